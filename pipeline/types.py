@@ -43,7 +43,7 @@ class TurnDirection(IntEnum):
 
 
 class Maneuver(IntEnum):
-    """The paper's six AGENT maneuver classes (SPEC §3.2); codes are what labels store (-1 = none)."""
+    """The paper's six AGENT maneuver classes (SPEC §3.2); labels store these codes, -1 = none."""
 
     MAINTAIN_SPEED = 0
     ACCELERATE = 1
@@ -191,7 +191,9 @@ class CityMap:
         return offsets, flat
 
     @classmethod
-    def from_segments(cls, city: City, segments: Sequence[LaneSegment], source: str = "") -> CityMap:
+    def from_segments(
+        cls, city: City, segments: Sequence[LaneSegment], source: str = ""
+    ) -> CityMap:
         """Build a map whose bbox table is hallucinated from the centerlines (no table files)."""
         bbox = np.array([halluc_bbox(s.centerline) for s in segments]).reshape(-1, 4)
         return cls(city=city, segments=tuple(segments), halluc_bbox=bbox, source=source)
@@ -207,7 +209,7 @@ class CityMap:
         return self.segments[self.row_of[lane_id]]
 
     def rows_in_box(self, x_min: float, y_min: float, x_max: float, y_max: float) -> np.ndarray:
-        """Table rows (ascending) whose hallucinated bbox overlaps the query box (closed intervals)."""
+        """Table rows (ascending) whose hallucinated bbox overlaps the box (closed intervals)."""
         b = self.halluc_bbox
         hit = (b[:, 0] <= x_max) & (b[:, 2] >= x_min) & (b[:, 1] <= y_max) & (b[:, 3] >= y_min)
         return np.flatnonzero(hit)

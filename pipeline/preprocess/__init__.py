@@ -1,0 +1,1 @@
+"""Per-scene preprocessing: normalisation, lane graph, pseudo-labels."""

@@ -1,0 +1,191 @@
+"""Write a whole synthetic dataset root in the released Argoverse v1 layout.
+
+    ROOT/map_files/pruned_argoverse_{MIA_10316,PIT_10314}_vector_map.xml (+ tableidx JSON, bbox npy)
+    ROOT/train/data/<id>.csv, ROOT/val/data/<id>.csv, ROOT/test_obs/data/<id>.csv
+    ROOT/SYNTHETIC.json       generator version, seed, profile, counts, measured density
+    ROOT/ground_truth.csv     per sequence: split, seq_id, city, the AGENT's true maneuver
+
+Every sequence draws from its own seed (root seed, split, index), so the bytes do not depend on
+the number of worker processes. The root is built under a temporary name and renamed at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ..argoverse.forecasting import write_forecasting_csv
+from ..argoverse.map_files import write_map_files
+from ..constants import MAP_DIR, OBS_STEPS, SPLIT_DIRS, SPLIT_STEPS, SPLITS
+from ..types import City, CityMap, Maneuver
+from .roads import generate_city, road_profile
+from .traffic import TrafficGenerator, traffic_profile
+
+#: Bump when the generator's output changes for the same seed and profile.
+GENERATOR_VERSION = "1.0"
+METADATA_FILE = "SYNTHETIC.json"
+GROUND_TRUTH_FILE = "ground_truth.csv"
+
+
+@dataclass(frozen=True)
+class SynthPreset:
+    """Sequence counts and city mix of a named profile (map/traffic knobs live in roads/traffic)."""
+
+    train: int
+    val: int
+    test: int
+    mia_fraction: float = 0.5
+
+
+PRESETS: dict[str, SynthPreset] = {
+    "tiny": SynthPreset(train=40, val=20, test=10),
+    "default": SynthPreset(train=4000, val=800, test=400),
+    "dense": SynthPreset(train=2000, val=500, test=200),
+}
+
+
+@dataclass(frozen=True)
+class SynthSummary:
+    root: str
+    profile: str
+    seed: int
+    counts: dict[str, int]
+    lanes_per_city: dict[str, int]
+    seconds: float
+    mean_lane_nodes_100m: float
+    mean_actors_step19_100m: float
+
+
+# Per-process state for worker processes (set once by _init_worker, read by _make_sequence).
+_STATE: dict = {}
+
+
+def _sequence_seed(seed: int, split_index: int, index: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence(seed, spawn_key=(split_index, index))
+
+
+def _init_worker(generators: dict[City, TrafficGenerator], maps: dict[City, CityMap],
+                 out: Path, mia_fraction: float) -> None:
+    _STATE.update(generators=generators, maps=maps, out=out, mia_fraction=mia_fraction)
+
+
+def _density(city_map: CityMap, xy: np.ndarray, step19: np.ndarray) -> tuple[int, int]:
+    """Lane nodes and actors (observed at step 19) within ±100 m of the AGENT at step 19."""
+    centre = step19[0]
+    rows = city_map.rows_near(centre[0], centre[1], 100.0)
+    nodes = 0
+    if rows.size:
+        pts = np.concatenate([city_map.centerline(r) for r in rows])
+        lens = np.diff(city_map.centerline_offsets)[rows]
+        mids = (pts[1:] + pts[:-1]) / 2
+        keep = np.ones(len(mids), dtype=bool)
+        keep[np.cumsum(lens)[:-1] - 1] = False  # drop pairs that straddle two lanes
+        inside = np.all(np.abs(mids[keep] - centre) <= 100.0, axis=1)
+        nodes = int(inside.sum())
+    actors = int(np.all(np.abs(step19 - centre) <= 100.0, axis=1).sum())
+    return nodes, actors
+
+
+def _make_sequence(job: tuple[int, int, int, int]) -> tuple[str, int, str, int, int, int]:
+    seed, split_index, index, seq_id = job
+    rng = np.random.default_rng(_sequence_seed(seed, split_index, index))
+    city = City.MIA if rng.random() < _STATE["mia_fraction"] else City.PIT
+    split = SPLITS[split_index]
+    scene = _STATE["generators"][city].scene(seq_id, SPLIT_STEPS[split], rng)
+    seq = scene.sequence
+    write_forecasting_csv(_STATE["out"] / SPLIT_DIRS[split] / f"{seq_id}.csv", seq)
+    at19 = seq.row_step == OBS_STEPS - 1
+    step19 = seq.xy[at19][np.argsort(seq.row_track[at19], kind="stable")]
+    nodes, actors = _density(_STATE["maps"][city], seq.xy, step19)
+    return split, seq_id, city.value, int(scene.maneuver), nodes, actors
+
+
+def _jobs(seed: int, counts: dict[str, int]) -> Iterator[tuple[int, int, int, int]]:
+    next_id = 1
+    for split_index, split in enumerate(SPLITS):
+        for index in range(counts[split]):
+            yield seed, split_index, index, next_id
+            next_id += 1
+
+
+def generate_dataset(out: str | Path, profile: str = "default", seed: int = 0,
+                     counts: dict[str, int | None] | None = None,
+                     workers: int | None = None) -> SynthSummary:
+    """Generate the dataset root `out` (replacing it) and return what was written."""
+    if profile not in PRESETS:
+        raise ValueError(f"unknown synth profile {profile!r} (choose from {', '.join(PRESETS)})")
+    preset = PRESETS[profile]
+    n = {s: getattr(preset, s) for s in SPLITS}
+    n.update({k: v for k, v in (counts or {}).items() if v is not None})
+    start = time.perf_counter()
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    for split in SPLITS:
+        (tmp / SPLIT_DIRS[split]).mkdir(parents=True)
+
+    maps: dict[City, CityMap] = {}
+    for i, city in enumerate(City):
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(100 + i,)))
+        maps[city] = CityMap.from_segments(city, generate_city(city, road_profile(profile), rng))
+        write_map_files(tmp / MAP_DIR, maps[city])
+    generators = {c: TrafficGenerator(m, traffic_profile(profile)) for c, m in maps.items()}
+
+    jobs = list(_jobs(seed, n))
+    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) // 50 + 1))
+    init = (generators, maps, tmp, preset.mia_fraction)
+    bar = tqdm(total=len(jobs), desc=f"synth {profile}", unit="seq", smoothing=0.1)
+    rows = []
+    if workers == 1:
+        _init_worker(*init)
+        results: Iterator = map(_make_sequence, jobs)
+    else:  # fork shares the generated maps with the workers without pickling them
+        pool = mp.get_context("fork").Pool(workers, _init_worker, init)
+        results = pool.imap(_make_sequence, jobs, chunksize=32)
+    try:
+        for row in results:
+            rows.append(row)
+            bar.update()
+    finally:
+        bar.close()
+        if workers > 1:
+            pool.terminate()
+
+    lines = ["split,seq_id,city,maneuver"]
+    lines += [f"{sp},{sid},{city},{Maneuver(m).name.lower()}" for sp, sid, city, m, _, _ in rows]
+    (tmp / GROUND_TRUTH_FILE).write_text("\n".join(lines) + "\n")
+    nodes = np.array([r[4] for r in rows], dtype=float)
+    actors = np.array([r[5] for r in rows], dtype=float)
+    summary = SynthSummary(
+        root=str(out), profile=profile, seed=seed, counts=n,
+        lanes_per_city={c.value: m.num_lanes for c, m in maps.items()},
+        seconds=round(time.perf_counter() - start, 3),
+        mean_lane_nodes_100m=round(float(nodes.mean()), 1) if rows else 0.0,
+        mean_actors_step19_100m=round(float(actors.mean()), 1) if rows else 0.0,
+    )
+    meta = {
+        "synthetic": True,
+        "generator": "ssl-lanes synth",
+        "generator_version": GENERATOR_VERSION,
+        "profile": profile,
+        "seed": seed,
+        "counts": n,
+        "lanes_per_city": summary.lanes_per_city,
+        "mean_lane_nodes_within_100m": summary.mean_lane_nodes_100m,
+        "mean_actors_at_step19_within_100m": summary.mean_actors_step19_100m,
+        "maneuver_counts": {m.name.lower(): int(sum(r[3] == m for r in rows)) for m in Maneuver},
+    }
+    (tmp / METADATA_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    shutil.rmtree(out, ignore_errors=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(tmp, out)
+    return summary

@@ -1,0 +1,90 @@
+"""Typed view of `params.yaml`: one frozen dataclass per stage section.
+
+Every default lives in `params.yaml`; the dataclass defaults below only mirror it so that library
+code and tests can build configs without a file. Unknown keys are errors, not silently ignored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from .errors import ConfigError
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class DataParams:
+    """Where the Argoverse v1 dataset root is: the synthetic default or a real download."""
+
+    root: str = "data/synthetic"
+
+
+@dataclass(frozen=True)
+class SynthParams:
+    """`ssl-lanes synth`: the embedded synthetic two-city dataset."""
+
+    profile: str = "default"
+    seed: int = 0
+    out: str = "data/synthetic"
+    #: Per-split sequence counts; None keeps the profile's preset.
+    train: int | None = None
+    val: int | None = None
+    test: int | None = None
+
+
+@dataclass(frozen=True)
+class Params:
+    data: DataParams = field(default_factory=DataParams)
+    synth: SynthParams = field(default_factory=SynthParams)
+
+
+def _check_scalar(hint: Any, value: Any, where: str) -> Any:
+    """Accept `value` for a scalar field annotated `hint` (int, float, str, bool, or `X | None`)."""
+    args = typing.get_args(hint) or (hint,)
+    if value is None and type(None) in args:
+        return None
+    for t in args:
+        if t is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if t in (int, str, bool) and type(value) is t:
+            return value
+    names = " | ".join(getattr(t, "__name__", str(t)) for t in args)
+    raise ConfigError(f"{where}: expected {names}, got {value!r}")
+
+
+def _build(cls: type[T], raw: Any, where: str) -> T:
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {type(raw).__name__}")
+    hints = typing.get_type_hints(cls)
+    unknown = sorted(set(raw) - set(hints))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(map(str, unknown))}")
+    values = {}
+    for name, value in raw.items():
+        hint, key = hints[name], f"{where}: {name}"
+        if dataclasses.is_dataclass(hint):
+            values[name] = _build(hint, value, f"{where}: {name}")
+        else:
+            values[name] = _check_scalar(hint, value, key)
+    return cls(**values)
+
+
+def load_params(path: str | Path = "params.yaml") -> Params:
+    """Read `params.yaml`; a missing file gives the built-in defaults."""
+    p = Path(path)
+    if not p.exists():
+        return Params()
+    try:
+        raw = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{p}: not valid YAML ({exc})") from None
+    return _build(Params, raw, str(p))
