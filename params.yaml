@@ -14,3 +14,15 @@ synth:
   train: null        # sequence counts per split; null keeps the profile's preset
   val: null
   test: null
+
+# Raw sequences → Parquet shards under data/shards/<split>/ (SPEC §1–3.1; [ref] values).
+preprocess:
+  out: data/shards
+  shard_size: 2048        # scenes per shard file
+  row_group_size: 128     # scenes per Parquet row group
+  workers: 0              # processes; 0 = all cores
+  on_error: fail          # fail | skip (skipped sequences listed in <split>/report.json)
+  pred_range: [-100.0, 100.0, -100.0, 100.0]   # x_min, x_max, y_min, y_max, scene frame, metres
+  num_scales: 6           # dilated pre/suc powers 1, 2, 4, 8, 16, 32
+  cross_dist: 6.0         # node-level left/right: max centre distance, m
+  cross_angle_deg: 45.0   # ... and max heading difference

@@ -7,10 +7,12 @@ Errors of the project's own types are printed as one line and exit non-zero.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Sequence
 from dataclasses import asdict
+from pathlib import Path
 
 from .errors import SSLLanesError
 from .params import Params, load_params
@@ -40,6 +42,33 @@ def _cmd_validate(args: argparse.Namespace, params: Params) -> int:
     return main_validate(args.root or params.data.root)
 
 
+def _write_json(path: str | Path, data: dict) -> None:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    tmp.replace(p)
+
+
+def _cmd_preprocess(args: argparse.Namespace, params: Params) -> int:
+    from .pipeline.preprocess.stage import preprocess_split
+
+    p = params.preprocess
+    if args.out:
+        p = dataclasses.replace(p, out=args.out)
+    root = args.root or params.data.root
+    for split in args.split:
+        report = preprocess_split(root, split, p, workers=args.workers)
+        metrics = report.metrics()
+        print(f"preprocess {split}: {json.dumps(metrics)}")
+        if report.skipped:
+            print(f"preprocess {split}: skipped {len(report.skipped)} sequence(s), listed in "
+                  f"{Path(p.out) / split / 'report.json'}")
+        if args.metrics:
+            _write_json(Path(args.metrics) / f"{split}.json", metrics)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ssl-lanes", description=__doc__.splitlines()[0])
     parser.add_argument("--params", default="params.yaml",
@@ -54,6 +83,15 @@ def build_parser() -> argparse.ArgumentParser:
         synth.add_argument(f"--{split}", type=int, metavar="N", help=f"{split} sequences")
     synth.add_argument("--workers", type=int, help="processes (default: all cores)")
     synth.set_defaults(func=_cmd_synth)
+
+    pre = sub.add_parser("preprocess", help="raw sequences of a split → Parquet shards")
+    pre.add_argument("--split", nargs="+", default=["train", "val", "test"],
+                     choices=["train", "val", "test"])
+    pre.add_argument("--root", help="dataset root (default: params data.root)")
+    pre.add_argument("--out", help="shard folder (default: params preprocess.out)")
+    pre.add_argument("--workers", type=int, help="processes (default: params, 0 = all cores)")
+    pre.add_argument("--metrics", help="folder for <split>.json timing metrics")
+    pre.set_defaults(func=_cmd_preprocess)
 
     validate = sub.add_parser("validate", help="check an Argoverse v1 dataset root")
     validate.add_argument("root", nargs="?", help="dataset root (default: params data.root)")

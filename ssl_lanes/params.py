@@ -40,13 +40,40 @@ class SynthParams:
 
 
 @dataclass(frozen=True)
+class PreprocessParams:
+    """`ssl-lanes preprocess`: raw sequences → Parquet shards (SPEC §1–3.1)."""
+
+    out: str = "data/shards"
+    shard_size: int = 2048  # scenes per shard file (≈ 100 shards for the full train split)
+    row_group_size: int = 128  # scenes per Parquet row group
+    workers: int = 0  # 0 = all cores
+    on_error: str = "fail"  # fail | skip (skipped sequences are listed in the split's report)
+    pred_range: tuple[float, float, float, float] = (-100.0, 100.0, -100.0, 100.0)
+    num_scales: int = 6
+    cross_dist: float = 6.0
+    cross_angle_deg: float = 45.0
+
+    def __post_init__(self) -> None:
+        if self.on_error not in ("fail", "skip"):
+            raise ConfigError(f"preprocess.on_error must be fail or skip, got {self.on_error!r}")
+        if self.shard_size < 1 or self.row_group_size < 1:
+            raise ConfigError("preprocess.shard_size and row_group_size must be >= 1")
+
+
+@dataclass(frozen=True)
 class Params:
     data: DataParams = field(default_factory=DataParams)
     synth: SynthParams = field(default_factory=SynthParams)
+    preprocess: PreprocessParams = field(default_factory=PreprocessParams)
 
 
 def _check_scalar(hint: Any, value: Any, where: str) -> Any:
     """Accept `value` for a scalar field annotated `hint` (int, float, str, bool, or `X | None`)."""
+    if typing.get_origin(hint) is tuple:
+        items = typing.get_args(hint)
+        if not isinstance(value, (list, tuple)) or len(value) != len(items):
+            raise ConfigError(f"{where}: expected a list of {len(items)} values, got {value!r}")
+        return tuple(_check_scalar(t, v, where) for t, v in zip(items, value, strict=True))
     args = typing.get_args(hint) or (hint,)
     if value is None and type(None) in args:
         return None

@@ -1,0 +1,198 @@
+"""The `preprocess` stage: one split of a dataset root → Parquet shards + a report.
+
+The parent process streams raw CSV bytes (folder in id order, tarball in archive order), cuts
+them into shards of `shard_size` sequences and hands each shard to a worker process, with at
+most two shards per worker in flight so memory stays bounded whatever the split size. Workers
+parse maps once each (cached), parse `row_group_size` CSVs per pyarrow call, and stream row
+groups into their shard file. The split folder is built under a temporary name and renamed at
+the end: a killed run leaves no partial output, and a re-run writes identical bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import shutil
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from itertools import islice
+from pathlib import Path
+
+from tqdm import tqdm
+
+from ssl_lanes.errors import DataError
+from ssl_lanes.params import PreprocessParams
+
+from ..argoverse.dataset import ArgoverseDataset
+from ..argoverse.forecasting import iter_raw, parse_forecasting_batch
+from ..constants import SPLIT_STEPS
+from ..shards import ShardWriter, records_table
+from ..types import Split
+from .config import PreprocessConfig
+from .record import preprocess_scene
+
+REPORT_FILE = "report.json"
+PHASES = ("parse", "compute", "write")
+
+
+def preprocess_config(p: PreprocessParams) -> PreprocessConfig:
+    return PreprocessConfig(pred_range=p.pred_range, num_scales=p.num_scales,
+                            cross_dist=p.cross_dist, cross_angle=math.radians(p.cross_angle_deg))
+
+
+@dataclass
+class ShardResult:
+    index: int
+    scenes: int = 0
+    skipped: list[tuple[str, str]] = field(default_factory=list)  # (source, reason)
+    seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
+
+
+@dataclass(frozen=True)
+class _Job:
+    root: str
+    split: str
+    out: str
+    params: PreprocessParams
+
+
+def _process_shard(job: _Job, index: int, files: list[tuple[str, bytes]]) -> ShardResult:
+    dataset = ArgoverseDataset(Path(job.root))
+    cfg = preprocess_config(job.params)
+    with_future = job.split != Split.TEST.value
+    res = ShardResult(index)
+    writer = ShardWriter(Path(job.out) / f"part-{index:05d}.parquet")
+    try:
+        for lo in range(0, len(files), job.params.row_group_size):
+            t0 = time.perf_counter()
+            parsed = parse_forecasting_batch(files[lo:lo + job.params.row_group_size],
+                                             SPLIT_STEPS[job.split])
+            t1 = time.perf_counter()
+            records, track_ids = [], []
+            for item in parsed:
+                try:
+                    if isinstance(item, DataError):
+                        raise item
+                    rec = preprocess_scene(item, dataset.city_map(item.city), cfg, with_future)
+                except DataError as err:
+                    if job.params.on_error == "fail":
+                        raise
+                    res.skipped.append((err.path, err.problem))
+                    continue
+                records.append(rec)
+                track_ids.append([item.track_ids[t] for t in rec.actors.track_idcs])
+            t2 = time.perf_counter()
+            if records:
+                writer.write(records_table(records, track_ids))
+            res.scenes += len(records)
+            t3 = time.perf_counter()
+            for phase, dt in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2), strict=True):
+                res.seconds[phase] += dt
+    except BaseException:
+        writer.abort()
+        raise
+    writer.close()
+    return res
+
+
+_JOB: _Job | None = None
+
+
+def _init_worker(job: _Job) -> None:
+    global _JOB
+    _JOB = job
+
+
+def _run_in_worker(task: tuple[int, list[tuple[str, bytes]]]) -> ShardResult:
+    assert _JOB is not None
+    return _process_shard(_JOB, *task)
+
+
+def _shards(raw: Iterator[tuple[str, bytes]], size: int
+            ) -> Iterator[tuple[int, list[tuple[str, bytes]]]]:
+    index = 0
+    while chunk := list(islice(raw, size)):
+        yield index, chunk
+        index += 1
+
+
+def _bounded(tasks: Iterator, limit: threading.Semaphore) -> Iterator:
+    for task in tasks:
+        limit.acquire()
+        yield task
+
+
+@dataclass(frozen=True)
+class SplitReport:
+    split: str
+    scenes: int
+    shards: int
+    skipped: list[tuple[str, str]]
+    seconds: float
+    phase_seconds: dict[str, float]
+    shard_bytes: int
+
+    def deterministic(self) -> dict:
+        """The part of the report that goes into the (byte-identical) output folder."""
+        return {"split": self.split, "scenes": self.scenes, "shards": self.shards,
+                "skipped": [{"source": Path(s).name, "reason": r} for s, r in self.skipped]}
+
+    def metrics(self) -> dict:
+        n = max(self.scenes, 1)
+        return {"scenes": self.scenes, "skipped": len(self.skipped), "seconds": self.seconds,
+                "scenes_per_s": round(self.scenes / max(self.seconds, 1e-9), 1),
+                "bytes_per_scene": round(self.shard_bytes / n, 1),
+                "ms_per_scene_by_phase": {k: round(1e3 * v / n, 3)
+                                          for k, v in self.phase_seconds.items()}}
+
+
+def preprocess_split(root: str | Path, split: str, params: PreprocessParams,
+                     workers: int | None = None, progress: bool = True) -> SplitReport:
+    """Preprocess one split of `root` into `params.out/<split>/` (replacing it)."""
+    split = Split(split).value
+    dataset = ArgoverseDataset(Path(root))
+    if dataset.split_source(split) is None:
+        raise DataError(root, f"no {split} split (neither its CSV folder nor its tarball)")
+    out = Path(params.out) / split
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    job = _Job(str(root), split, str(tmp), params)
+    workers = workers or params.workers or os.cpu_count() or 1
+    start = time.perf_counter()
+    results: list[ShardResult] = []
+    bar = tqdm(desc=f"preprocess {split}", unit="scene", disable=not progress, smoothing=0.05)
+    tasks = _shards(iter_raw(root, split), params.shard_size)
+    try:
+        if workers == 1:
+            for index, files in tasks:
+                results.append(_process_shard(job, index, files))
+                bar.update(results[-1].scenes + len(results[-1].skipped))
+        else:
+            limit = threading.Semaphore(2 * workers)
+            with mp.get_context("spawn").Pool(workers, _init_worker, (job,)) as pool:
+                for res in pool.imap_unordered(_run_in_worker, _bounded(tasks, limit)):
+                    limit.release()
+                    results.append(res)
+                    bar.update(res.scenes + len(res.skipped))
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        bar.close()
+    results.sort(key=lambda r: r.index)
+    phase = {p: round(sum(r.seconds[p] for r in results), 3) for p in PHASES}
+    report = SplitReport(
+        split=split, scenes=sum(r.scenes for r in results), shards=len(results),
+        skipped=[s for r in results for s in r.skipped],
+        seconds=round(time.perf_counter() - start, 3), phase_seconds=phase,
+        shard_bytes=sum(p.stat().st_size for p in tmp.glob("part-*.parquet")),
+    )
+    (tmp / REPORT_FILE).write_text(json.dumps(report.deterministic(), indent=2) + "\n")
+    shutil.rmtree(out, ignore_errors=True)
+    os.replace(tmp, out)
+    return report

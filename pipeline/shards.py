@@ -1,0 +1,247 @@
+"""The Parquet shard format: one row per scene, flat typed lists, versioned schema.
+
+Every per-scene array is stored flattened as `list<primitive>`; its shape comes back from the
+schema below (`item_shape`) and the list length, so a reader gets numpy views of one contiguous
+buffer per column and row group — no nested lists, no Python objects. Edge lists hold (u, v)
+pairs, "u receives a message from v", indices into the scene's nodes. Dilated edges are stored per
+scale s as `pre_s` / `suc_s`: walks of exactly 2**s steps (SPEC §2.5).
+
+Column order and writer options are fixed and no timestamps are written, so the same scenes give
+byte-identical files for the same package versions.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ssl_lanes.errors import DataError
+
+from .preprocess.record import SceneRecord
+
+SCHEMA_VERSION = "1"
+NUM_SCALES = 6  # stored dilation scales; PreprocessConfig.num_scales must match
+
+
+@dataclass(frozen=True)
+class Column:
+    """One per-scene array column: arrow value type and the shape of one item."""
+
+    name: str
+    value_type: pa.DataType
+    item_shape: tuple[int, ...] = ()
+    nullable: bool = False  # only futures: null on the test split
+    doc: str = ""
+
+
+def _edge(name: str, doc: str) -> Column:
+    return Column(name, pa.int32(), (2,), doc=doc)
+
+
+ARRAY_COLUMNS: tuple[Column, ...] = (
+    Column("track_ids", pa.string(), doc="(A,) TRACK_ID; AGENT first"),
+    Column("object_types", pa.int8(), doc="(A,) ObjectType code"),
+    Column("feats", pa.float32(), (20, 3), doc="(A, 20, 3) history [dx, dy, valid], scene frame"),
+    Column("ctrs", pa.float32(), (2,), doc="(A, 2) position at step 19, scene frame"),
+    Column("future", pa.float32(), (30, 2), True, "(A, 30, 2) steps 20..49, scene frame"),
+    Column("future_valid", pa.bool_(), (30,), True, "(A, 30) validity of `future`"),
+    Column("lane_ids", pa.int64(), doc="(L,) map lane ids, table-row order"),
+    Column("node_ctrs", pa.float32(), (2,), doc="(N, 2) segment midpoints"),
+    Column("node_feats", pa.float32(), (2,), doc="(N, 2) segment vectors"),
+    Column("turn", pa.bool_(), (2,), doc="(N, 2) [turns left, turns right]"),
+    Column("control", pa.bool_(), doc="(N,) has_traffic_control"),
+    Column("intersect", pa.bool_(), doc="(N,) is_intersection"),
+    Column("lane_idcs", pa.int32(), doc="(N,) index of the node's lane in lane_ids"),
+    Column("d2i", pa.int16(), doc="(N,) lane-level hops to the nearest intersection, -1 = none"),
+    _edge("pre_pairs", "(P, 2) lane j is lane i's predecessor"),
+    _edge("suc_pairs", "(P, 2) lane j is lane i's successor"),
+    _edge("left_pairs", "(P, 2) lane j is lane i's left neighbour"),
+    _edge("right_pairs", "(P, 2) lane j is lane i's right neighbour"),
+    *(_edge(f"pre_{s}", f"(E, 2) node pre edges, {2**s}-step walks") for s in range(NUM_SCALES)),
+    *(_edge(f"suc_{s}", f"(E, 2) node suc edges, {2**s}-step walks") for s in range(NUM_SCALES)),
+    _edge("left", "(E, 2) node-level left neighbour edges"),
+    _edge("right", "(E, 2) node-level right neighbour edges"),
+)
+SCALAR_FIELDS: tuple[pa.Field, ...] = (
+    pa.field("seq_id", pa.int64(), nullable=False),
+    pa.field("city", pa.string(), nullable=False),
+    pa.field("orig", pa.list_(pa.float64(), 2), nullable=False),
+    pa.field("theta", pa.float64(), nullable=False),
+)
+SCHEMA = pa.schema(
+    [*SCALAR_FIELDS,
+     *(pa.field(c.name, pa.list_(c.value_type), nullable=c.nullable) for c in ARRAY_COLUMNS)],
+    metadata={"ssl_lanes.shard_schema_version": SCHEMA_VERSION},
+)
+_FLOAT_COLUMNS = [c.name for c in ARRAY_COLUMNS if pa.types.is_floating(c.value_type)]
+
+
+def record_arrays(rec: SceneRecord) -> dict[str, np.ndarray | None]:
+    """The arrays of one scene, keyed by column name (shapes as documented in ARRAY_COLUMNS)."""
+    a, g = rec.actors, rec.graph
+    if len(g.pre) != NUM_SCALES:
+        raise ValueError(f"shards store {NUM_SCALES} dilation scales, record has {len(g.pre)}")
+    out: dict[str, np.ndarray | None] = {
+        "object_types": a.object_types, "feats": a.feats, "ctrs": a.ctrs,
+        "future": a.future, "future_valid": a.future_valid,
+        "lane_ids": g.lane_ids, "node_ctrs": g.ctrs, "node_feats": g.feats, "turn": g.turn,
+        "control": g.control, "intersect": g.intersect, "lane_idcs": g.lane_idcs, "d2i": rec.d2i,
+        "pre_pairs": g.pre_pairs, "suc_pairs": g.suc_pairs,
+        "left_pairs": g.left_pairs, "right_pairs": g.right_pairs, "left": g.left, "right": g.right,
+    }
+    for s in range(NUM_SCALES):
+        out[f"pre_{s}"], out[f"suc_{s}"] = g.pre[s], g.suc[s]
+    return out
+
+
+def _list_array(chunks: Sequence[np.ndarray | None], value_type: pa.DataType) -> pa.Array:
+    """A list<value_type> array from per-scene arrays (flattened), None → null."""
+    lengths = np.array([0 if c is None else c.size for c in chunks], dtype=np.int64)
+    offsets = np.zeros(len(chunks) + 1, dtype=np.int32)
+    np.cumsum(lengths, out=offsets[1:])
+    present = [c.reshape(-1) for c in chunks if c is not None]
+    dtype = value_type.to_pandas_dtype()
+    values = np.concatenate(present).astype(dtype, copy=False) if present else np.zeros(0, dtype)
+    mask = None
+    if any(c is None for c in chunks):
+        mask = pa.array([c is None for c in chunks], type=pa.bool_())
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values, type=value_type),
+                                    mask=mask)
+
+
+def records_table(records: Sequence[SceneRecord], track_ids: Sequence[Sequence[str]]) -> pa.Table:
+    """One Arrow table (a row group) from preprocessed scenes and their kept actors' TRACK_IDs."""
+    arrays = [record_arrays(r) for r in records]
+    cols: list[pa.Array] = [
+        pa.array([r.seq_id for r in records], pa.int64()),
+        pa.array([r.city.value for r in records], pa.string()),
+        pa.FixedSizeListArray.from_arrays(
+            pa.array(np.concatenate([r.orig for r in records]), pa.float64()), 2),
+        pa.array([r.theta for r in records], pa.float64()),
+    ]
+    for c in ARRAY_COLUMNS:
+        if c.name == "track_ids":
+            cols.append(pa.array([list(t) for t in track_ids], pa.list_(pa.string())))
+        else:
+            cols.append(_list_array([a[c.name] for a in arrays], c.value_type))
+    return pa.Table.from_arrays(cols, schema=SCHEMA)
+
+
+class ShardWriter:
+    """Streams row groups into `path` under a temporary name; `close()` renames it into place."""
+
+    def __init__(self, path: str | Path, compression_level: int = 3) -> None:
+        self.path = Path(path)
+        self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        self._writer = pq.ParquetWriter(
+            self.tmp, SCHEMA, compression="zstd", compression_level=compression_level,
+            use_dictionary=False, write_statistics=["seq_id", "city", "theta"],
+            column_encoding={f"{name}.list.element": "BYTE_STREAM_SPLIT"
+                             for name in _FLOAT_COLUMNS},
+        )
+        self.rows = 0
+
+    def write(self, table: pa.Table) -> None:
+        self._writer.write_table(table, row_group_size=max(1, table.num_rows))
+        self.rows += table.num_rows
+
+    def close(self) -> None:
+        self._writer.close()
+        os.replace(self.tmp, self.path)
+
+    def abort(self) -> None:
+        self._writer.close()
+        self.tmp.unlink(missing_ok=True)
+
+
+@dataclass(frozen=True)
+class ShardRows:
+    """One row group, columnar: flat numpy values and per-scene offsets (in items) per column."""
+
+    seq_id: np.ndarray
+    city: list[str]
+    orig: np.ndarray  # (B, 2) float64
+    theta: np.ndarray  # (B,) float64
+    values: dict[str, np.ndarray]  # column → (total items, *item_shape)
+    offsets: dict[str, np.ndarray]  # column → (B + 1,) int64 item offsets
+
+    def __len__(self) -> int:
+        return int(self.seq_id.shape[0])
+
+    def scene(self, i: int) -> dict[str, np.ndarray]:
+        """Scene i's arrays as views (futures are absent on the test split)."""
+        out = {"seq_id": self.seq_id[i], "orig": self.orig[i], "theta": self.theta[i]}
+        for name, v in self.values.items():
+            o = self.offsets[name]
+            out[name] = v[o[i]:o[i + 1]]
+        out["city"] = self.city[i]
+        return out
+
+
+_ITEM_SIZE = {c.name: int(np.prod(c.item_shape, dtype=np.int64)) for c in ARRAY_COLUMNS}
+_ITEM_SHAPE = {c.name: c.item_shape for c in ARRAY_COLUMNS}
+
+
+def _columnar(table: pa.Table) -> ShardRows:
+    values, offsets = {}, {}
+    for c in ARRAY_COLUMNS:
+        if c.name not in table.column_names:
+            continue
+        arr = table.column(c.name).combine_chunks()
+        if arr.null_count == len(arr) and c.nullable:
+            continue
+        off = arr.offsets.to_numpy().astype(np.int64)
+        flat = arr.values.to_numpy(zero_copy_only=False)
+        base = off[0]
+        flat = flat[base:off[-1]]
+        size = _ITEM_SIZE[c.name]
+        values[c.name] = flat.reshape(-1, *_ITEM_SHAPE[c.name]) if size > 1 else flat
+        offsets[c.name] = (off - base) // size
+    orig = table.column("orig").combine_chunks().values.to_numpy().reshape(-1, 2)
+    return ShardRows(
+        seq_id=table.column("seq_id").to_numpy(), city=table.column("city").to_pylist(),
+        orig=orig, theta=table.column("theta").to_numpy(), values=values, offsets=offsets,
+    )
+
+
+def check_schema(path: str | Path, pf: pq.ParquetFile) -> None:
+    meta = pf.schema_arrow.metadata or {}
+    version = meta.get(b"ssl_lanes.shard_schema_version", b"").decode()
+    if version != SCHEMA_VERSION:
+        raise DataError(path, f"shard schema version {version or 'missing'!s}, this code reads "
+                              f"{SCHEMA_VERSION}: re-run preprocessing")
+
+
+def iter_shard(path: str | Path, columns: Sequence[str] | None = None) -> Iterator[ShardRows]:
+    """The row groups of one shard file (optionally only some array columns)."""
+    try:
+        pf = pq.ParquetFile(path)
+    except (OSError, pa.ArrowInvalid) as exc:
+        raise DataError(path, f"not a readable Parquet shard ({exc})") from None
+    check_schema(path, pf)
+    wanted = None
+    if columns is not None:
+        wanted = [f.name for f in SCALAR_FIELDS] + [c for c in columns if c not in
+                                                     {f.name for f in SCALAR_FIELDS}]
+    for i in range(pf.num_row_groups):
+        yield _columnar(pf.read_row_group(i, columns=wanted))
+
+
+def shard_paths(folder: str | Path) -> list[Path]:
+    """The shard files of one split folder, in order."""
+    return sorted(Path(folder).glob("part-*.parquet"))
+
+
+def iter_scenes(folder: str | Path, columns: Sequence[str] | None = None
+                ) -> Iterator[dict[str, np.ndarray]]:
+    """Every scene of a split folder as a dict of numpy views, in shard order."""
+    for path in shard_paths(folder):
+        for rows in iter_shard(path, columns):
+            for i in range(len(rows)):
+                yield rows.scene(i)
