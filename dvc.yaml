@@ -1,5 +1,7 @@
-# ssl-lanes pipeline. `dvc repro` runs it end to end on the embedded synthetic dataset;
-# set `data.root` in params.yaml to a real Argoverse v1 root to preprocess real data instead.
+# ssl-lanes pipeline. `dvc repro` runs it end to end on the embedded synthetic dataset; set
+# `data.root` in params.yaml to a real Argoverse v1 root to preprocess real data instead.
+# Each stage lists exactly the code, data and params it reads, so changing a model or pretext
+# parameter never re-runs preprocessing.
 stages:
   synth:
     cmd: ssl-lanes synth
@@ -13,3 +15,30 @@ stages:
       - synth
     outs:
       - ${synth.out}
+
+  preprocess:
+    foreach: [train, val, test]
+    do:
+      cmd: ssl-lanes preprocess --split ${item} --metrics results/preprocess
+      deps:
+        - ${data.root}
+        - pipeline/argoverse
+        - pipeline/preprocess
+        - pipeline/shards.py
+        - pipeline/types.py
+        - pipeline/constants.py
+      params:
+        - data.root
+        - preprocess.out
+        - preprocess.shard_size
+        - preprocess.row_group_size
+        - preprocess.on_error
+        - preprocess.pred_range
+        - preprocess.num_scales
+        - preprocess.cross_dist
+        - preprocess.cross_angle_deg
+      outs:
+        - ${preprocess.out}/${item}
+      metrics:
+        - results/preprocess/${item}.json:
+            cache: false

@@ -158,9 +158,11 @@ def preprocess_split(root: str | Path, split: str, params: PreprocessParams,
     if dataset.split_source(split) is None:
         raise DataError(root, f"no {split} split (neither its CSV folder nor its tarball)")
     out = Path(params.out) / split
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for stale in out.parent.glob(f".{out.name}.tmp-*"):  # left by a killed run
+        shutil.rmtree(stale, ignore_errors=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    tmp.mkdir()
     job = _Job(str(root), split, str(tmp), params)
     workers = workers or params.workers or os.cpu_count() or 1
     start = time.perf_counter()

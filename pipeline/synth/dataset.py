@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ssl_lanes.errors import ConfigError
+
 from ..argoverse.forecasting import write_forecasting_csv
 from ..argoverse.map_files import write_map_files
 from ..constants import MAP_DIR, OBS_STEPS, SPLIT_DIRS, SPLIT_STEPS, SPLITS
@@ -78,7 +80,7 @@ def _init_worker(generators: dict[City, TrafficGenerator], maps: dict[City, City
     _STATE.update(generators=generators, maps=maps, out=out, mia_fraction=mia_fraction)
 
 
-def _density(city_map: CityMap, xy: np.ndarray, step19: np.ndarray) -> tuple[int, int]:
+def _density(city_map: CityMap, step19: np.ndarray) -> tuple[int, int]:
     """Lane nodes and actors (observed at step 19) within ±100 m of the AGENT at step 19."""
     centre = step19[0]
     rows = city_map.rows_near(centre[0], centre[1], 100.0)
@@ -105,7 +107,7 @@ def _make_sequence(job: tuple[int, int, int, int]) -> tuple[str, int, str, int, 
     write_forecasting_csv(_STATE["out"] / SPLIT_DIRS[split] / f"{seq_id}.csv", seq)
     at19 = seq.row_step == OBS_STEPS - 1
     step19 = seq.xy[at19][np.argsort(seq.row_track[at19], kind="stable")]
-    nodes, actors = _density(_STATE["maps"][city], seq.xy, step19)
+    nodes, actors = _density(_STATE["maps"][city], step19)
     return split, seq_id, city.value, int(scene.maneuver), nodes, actors
 
 
@@ -117,22 +119,8 @@ def _jobs(seed: int, counts: dict[str, int]) -> Iterator[tuple[int, int, int, in
             next_id += 1
 
 
-def generate_dataset(out: str | Path, profile: str = "default", seed: int = 0,
-                     counts: dict[str, int | None] | None = None,
-                     workers: int | None = None) -> SynthSummary:
-    """Generate the dataset root `out` (replacing it) and return what was written."""
-    if profile not in PRESETS:
-        raise ValueError(f"unknown synth profile {profile!r} (choose from {', '.join(PRESETS)})")
-    preset = PRESETS[profile]
-    n = {s: getattr(preset, s) for s in SPLITS}
-    n.update({k: v for k, v in (counts or {}).items() if v is not None})
-    start = time.perf_counter()
-    out = Path(out)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    for split in SPLITS:
-        (tmp / SPLIT_DIRS[split]).mkdir(parents=True)
-
+def _generate_into(tmp: Path, out: Path, profile: str, seed: int, preset: SynthPreset,
+                   n: dict[str, int], workers: int | None, start: float) -> SynthSummary:
     maps: dict[City, CityMap] = {}
     for i, city in enumerate(City):
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(100 + i,)))
@@ -185,7 +173,32 @@ def generate_dataset(out: str | Path, profile: str = "default", seed: int = 0,
         "maneuver_counts": {m.name.lower(): int(sum(r[3] == m for r in rows)) for m in Maneuver},
     }
     (tmp / METADATA_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-    shutil.rmtree(out, ignore_errors=True)
+    return summary
+
+
+def generate_dataset(out: str | Path, profile: str = "default", seed: int = 0,
+                     counts: dict[str, int | None] | None = None,
+                     workers: int | None = None) -> SynthSummary:
+    """Generate the dataset root `out` (replacing it) and return what was written."""
+    if profile not in PRESETS:
+        raise ConfigError(f"unknown synth profile {profile!r} (choose from {', '.join(PRESETS)})")
+    preset = PRESETS[profile]
+    n = {s: getattr(preset, s) for s in SPLITS}
+    n.update({k: v for k, v in (counts or {}).items() if v is not None})
+    start = time.perf_counter()
+    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    for stale in out.parent.glob(f".{out.name}.tmp-*"):  # left by a killed run
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    for split in SPLITS:
+        (tmp / SPLIT_DIRS[split]).mkdir(parents=True)
+
+    try:
+        summary = _generate_into(tmp, out, profile, seed, preset, n, workers, start)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    shutil.rmtree(out, ignore_errors=True)
     os.replace(tmp, out)
     return summary

@@ -1,0 +1,112 @@
+"""The DVC pipeline as a user runs it: repro on the tiny profile, byte-identical re-runs,
+sharing through a local remote, and params that must not re-run preprocessing."""
+
+from __future__ import annotations
+
+import filecmp
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.skipif(shutil.which("git") is None, reason="git is needed for DVC")
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    env.setdefault("GIT_AUTHOR_NAME", "t")
+    env.setdefault("GIT_AUTHOR_EMAIL", "t@example.invalid")
+    env.setdefault("GIT_COMMITTER_NAME", "t")
+    env.setdefault("GIT_COMMITTER_EMAIL", "t@example.invalid")
+    env["DVC_NO_ANALYTICS"] = "1"
+    return env
+
+
+def run(cwd: Path, *cmd: str) -> str:
+    res = subprocess.run(cmd, cwd=cwd, env=_env(), capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, f"{' '.join(cmd)} failed:\n{res.stdout}\n{res.stderr}"
+    return res.stdout
+
+
+def make_project(path: Path, **overrides: dict) -> Path:
+    """A git+DVC project with this repo's dvc.yaml, params.yaml (tiny profile) and code deps."""
+    path.mkdir(parents=True)
+    for name in ("dvc.yaml", "params.yaml", ".dvcignore"):
+        shutil.copy(REPO / name, path / name)
+    shutil.copytree(REPO / "pipeline", path / "pipeline",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    params = yaml.safe_load((path / "params.yaml").read_text())
+    params["synth"]["profile"] = "tiny"
+    params["preprocess"]["shard_size"] = 16  # several shards per split
+    params["preprocess"]["workers"] = 2
+    for section, values in overrides.items():
+        params[section].update(values)
+    (path / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    run(path, "git", "init", "-q")
+    run(path, "dvc", "init", "-q")
+    run(path, "dvc", "config", "core.analytics", "false")
+    return path
+
+
+def tree_files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    project = make_project(tmp_path_factory.mktemp("dvc") / "project")
+    run(project, "dvc", "repro")
+    return project
+
+
+def test_repro_writes_shards_for_every_split(reproduced: Path) -> None:
+    for split in ("train", "val", "test"):
+        parts = sorted((reproduced / "data/shards" / split).glob("part-*.parquet"))
+        assert parts, split
+    assert "up to date" in run(reproduced, "dvc", "status")
+
+
+def test_rerun_gives_byte_identical_outputs(reproduced: Path, tmp_path: Path) -> None:
+    other = make_project(tmp_path / "again")
+    run(other, "dvc", "repro")
+    for folder in ("data/synthetic", "data/shards"):
+        assert tree_files(reproduced / folder) == tree_files(other / folder), folder
+
+
+def test_unrelated_param_does_not_rerun_preprocessing(reproduced: Path) -> None:
+    params = yaml.safe_load((reproduced / "params.yaml").read_text())
+    params["preprocess"]["workers"] = 1  # does not change outputs, so it is not a dependency
+    (reproduced / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    assert "up to date" in run(reproduced, "dvc", "status")
+    params["preprocess"]["cross_dist"] = 5.0
+    (reproduced / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    status = run(reproduced, "dvc", "status")
+    assert "preprocess@train" in status and "synth" not in status.split("preprocess")[0]
+    params["preprocess"]["cross_dist"] = 6.0
+    params["preprocess"]["workers"] = 2
+    (reproduced / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+
+
+def test_share_through_local_remote(reproduced: Path, tmp_path: Path) -> None:
+    remote = tmp_path / "remote"
+    run(reproduced, "dvc", "remote", "add", "-f", "-d", "team", str(remote))
+    run(reproduced, "git", "add", "-A")
+    run(reproduced, "git", "commit", "-qm", "pipeline")
+    run(reproduced, "dvc", "push", "--run-cache")
+    clone = tmp_path / "clone"
+    run(tmp_path, "git", "clone", "-q", str(reproduced), str(clone))
+    run(clone, "dvc", "pull")
+    assert tree_files(clone / "data/shards") == tree_files(reproduced / "data/shards")
+    assert "up to date" in run(clone, "dvc", "status")
+    # A teammate can also rebuild from the pushed run-cache without recomputing.
+    shutil.rmtree(clone / "data")
+    out = run(clone, "dvc", "repro", "--pull")
+    assert "Running stage" not in out
+    assert filecmp.cmp(clone / "data/shards/train/part-00000.parquet",
+                       reproduced / "data/shards/train/part-00000.parquet", shallow=False)
