@@ -42,3 +42,19 @@ stages:
       metrics:
         - results/preprocess/${item}.json:
             cache: false
+
+  maneuvers:
+    cmd: ssl-lanes maneuvers --metrics results/maneuvers.json
+    deps:
+      - ${preprocess.out}/train
+      - ${preprocess.out}/val
+      - ${preprocess.out}/test
+      - pipeline/maneuvers.py
+      - pipeline/shards.py
+    params:
+      - maneuvers
+    outs:
+      - ${maneuvers.out}
+    metrics:
+      - results/maneuvers.json:
+          cache: false

@@ -26,3 +26,22 @@ preprocess:
   num_scales: 6           # dilated pre/suc powers 1, 2, 4, 8, 16, 32
   cross_dist: 6.0         # node-level left/right: max centre distance, m
   cross_angle_deg: 45.0   # ... and max heading difference
+
+# Constrained k-means maneuver labels (SPEC §3.2), fitted on train endpoints only.
+maneuvers:
+  out: data/maneuvers
+  lateral_angle_deg: 20.0     # |atan2(y, x)| of the 3 s endpoint above this → lateral group
+  stationary_radius: 0.0      # endpoints this close (m) stay longitudinal; 0 = SPEC rule
+  sample_size: 20000          # largest fit sample per group (min-cost flow is super-linear)
+  seed: 0
+  size_tolerance: 0.01        # cluster sizes within ±1 % of n / k
+  lateral_equal_size: true    # equal-size limits on the 2 lateral clusters too
+  n_init: 10
+  max_iter: 300
+  lane_width: 3.8             # start/end within this of their lane centerline (lane change)
+  heading_tolerance_deg: 45.0 # nearest lane must be heading-aligned within this
+  tie_margin: 0.5             # lanes within this (m) of the nearest also count (forks)
+  heading_baseline: 1.0       # end heading over the last ≥ this many metres
+  successor_hops: 3           # successor chain of the start lane searched for neighbours
+  figure: true                # data/maneuvers/endpoints.png
+  figure_points: 20000

@@ -69,6 +69,26 @@ def _cmd_preprocess(args: argparse.Namespace, params: Params) -> int:
     return 0
 
 
+def _cmd_maneuvers(args: argparse.Namespace, params: Params) -> int:
+    from .pipeline.maneuvers import run_maneuvers
+
+    metrics = run_maneuvers(
+        shards_dir=args.shards or params.preprocess.out,
+        out_dir=args.out or params.maneuvers.out,
+        dataset_root=args.root or params.data.root,
+        params=params.maneuvers,
+    )
+    if args.metrics:
+        _write_json(args.metrics, metrics)
+    for split in ("train", "val"):
+        agreement = metrics.get(split, {}).get("agreement")
+        if agreement:
+            print(f"maneuvers {split}: agreement with synthetic ground truth "
+                  f"{agreement['accuracy']:.4f} "
+                  f"(majority class {agreement['majority_baseline']:.4f})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ssl-lanes", description=__doc__.splitlines()[0])
     parser.add_argument("--params", default="params.yaml",
@@ -92,6 +112,13 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("--workers", type=int, help="processes (default: params, 0 = all cores)")
     pre.add_argument("--metrics", help="folder for <split>.json timing metrics")
     pre.set_defaults(func=_cmd_preprocess)
+
+    man = sub.add_parser("maneuvers", help="constrained k-means maneuver labels for every split")
+    man.add_argument("--shards", help="shard folder (default: params preprocess.out)")
+    man.add_argument("--out", help="label folder (default: params maneuvers.out)")
+    man.add_argument("--root", help="dataset root, for synthetic ground truth (default: data.root)")
+    man.add_argument("--metrics", help="metrics JSON file to write")
+    man.set_defaults(func=_cmd_maneuvers)
 
     validate = sub.add_parser("validate", help="check an Argoverse v1 dataset root")
     validate.add_argument("root", nargs="?", help="dataset root (default: params data.root)")

@@ -17,6 +17,9 @@ class DataError(SSLLanesError):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
 
+    def __reduce__(self) -> tuple:  # picklable across worker processes
+        return (type(self), (self.path, self.problem))
+
 
 class ConfigError(SSLLanesError):
     """params.yaml or a command-line option is invalid."""

@@ -61,10 +61,53 @@ class PreprocessParams:
 
 
 @dataclass(frozen=True)
+class ManeuverParams:
+    """`ssl-lanes maneuvers` (SPEC §3.2); mirrored by `params.yaml: maneuvers`."""
+
+    out: str = "data/maneuvers"
+    lateral_angle_deg: float = 20.0  # |atan2(y, x)| of the endpoint above this → lateral group
+    #: Endpoints closer than this (m) to the origin count as longitudinal whatever their angle
+    #: (a parked AGENT's endpoint is measurement noise); 0 = the SPEC rule exactly.
+    stationary_radius: float = 0.0
+    sample_size: int = 20000  # largest fit sample per group (seeded random subset beyond)
+    seed: int = 0  # sample draw and k-means initialisation
+    size_tolerance: float = 0.01  # size_min/max = floor/ceil((1 ∓ tol) n / k)
+    lateral_equal_size: bool = True  # size limits on the 2 lateral clusters too (paper)
+    n_init: int = 10
+    max_iter: int = 300
+    lane_width: float = 3.8  # m: start/end must lie this close to their lane's centerline
+    heading_tolerance_deg: float = 45.0  # lane segment vs motion heading, for the nearest lane
+    #: Lanes within this (m) of the nearest aligned lane also count as nearest (forks, merges).
+    tie_margin: float = 0.5
+    #: End heading over the last ≥ this many metres of the future (0 = future[28] → future[29]).
+    heading_baseline: float = 1.0
+    successor_hops: int = 3  # successor-chain depth of the start lane searched for neighbours
+    figure: bool = True  # write endpoints.png
+    figure_points: int = 20000  # most train endpoints drawn (seeded subsample)
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.lateral_angle_deg < 180.0:
+            raise ConfigError("maneuvers.lateral_angle_deg must be in (0, 180)")
+        if self.sample_size < 3:
+            raise ConfigError("maneuvers.sample_size must be >= 3")
+        if not 0.0 <= self.size_tolerance < 1.0:
+            raise ConfigError("maneuvers.size_tolerance must be in [0, 1)")
+        if self.n_init < 1 or self.max_iter < 1 or self.successor_hops < 0:
+            raise ConfigError("maneuvers.n_init, max_iter must be >= 1, successor_hops >= 0")
+        if self.lane_width <= 0 or not 0 < self.heading_tolerance_deg <= 180:
+            raise ConfigError("maneuvers.lane_width must be > 0, heading_tolerance_deg in (0, 180]")
+        if self.tie_margin < 0 or self.heading_baseline < 0:
+            raise ConfigError("maneuvers.tie_margin and heading_baseline must be >= 0")
+        if self.stationary_radius < 0 or self.figure_points < 1:
+            raise ConfigError("maneuvers.stationary_radius must be >= 0, figure_points >= 1")
+
+
+@dataclass(frozen=True)
 class Params:
     data: DataParams = field(default_factory=DataParams)
     synth: SynthParams = field(default_factory=SynthParams)
     preprocess: PreprocessParams = field(default_factory=PreprocessParams)
+    maneuvers: ManeuverParams = field(default_factory=ManeuverParams)
 
 
 def _check_scalar(hint: Any, value: Any, where: str) -> Any:

@@ -15,11 +15,12 @@ import math
 import multiprocessing as mp
 import os
 import shutil
-import threading
 import time
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from itertools import islice
+from multiprocessing.pool import AsyncResult
 from pathlib import Path
 
 from tqdm import tqdm
@@ -120,12 +121,6 @@ def _shards(raw: Iterator[tuple[str, bytes]], size: int
         index += 1
 
 
-def _bounded(tasks: Iterator, limit: threading.Semaphore) -> Iterator:
-    for task in tasks:
-        limit.acquire()
-        yield task
-
-
 @dataclass(frozen=True)
 class SplitReport:
     split: str
@@ -174,13 +169,17 @@ def preprocess_split(root: str | Path, split: str, params: PreprocessParams,
             for index, files in tasks:
                 results.append(_process_shard(job, index, files))
                 bar.update(results[-1].scenes + len(results[-1].skipped))
-        else:
-            limit = threading.Semaphore(2 * workers)
+        else:  # at most two shards per worker in flight: bounded memory on any split size
             with mp.get_context("spawn").Pool(workers, _init_worker, (job,)) as pool:
-                for res in pool.imap_unordered(_run_in_worker, _bounded(tasks, limit)):
-                    limit.release()
-                    results.append(res)
-                    bar.update(res.scenes + len(res.skipped))
+                pending: deque[AsyncResult] = deque()
+                for task in tasks:
+                    pending.append(pool.apply_async(_run_in_worker, (task,)))
+                    while pending and (len(pending) >= 2 * workers or pending[0].ready()):
+                        results.append(pending.popleft().get())
+                        bar.update(results[-1].scenes + len(results[-1].skipped))
+                while pending:
+                    results.append(pending.popleft().get())
+                    bar.update(results[-1].scenes + len(results[-1].skipped))
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

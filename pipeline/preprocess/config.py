@@ -1,0 +1,35 @@
+"""Preprocessing parameters (SPEC §1–2): reference defaults, overridden from params.yaml."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from ssl_lanes.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    """Per-scene preprocessing settings.
+
+    `pred_range` is (x_min, x_max, y_min, y_max) in the scene frame, closed intervals.
+    `cross_dist` / `cross_angle`: node-level left/right edges need a centre distance strictly below
+    `cross_dist` metres and a wrapped segment-heading difference strictly below `cross_angle` rad.
+    """
+
+    pred_range: tuple[float, float, float, float] = (-100.0, 100.0, -100.0, 100.0)
+    num_scales: int = 6
+    cross_dist: float = 6.0
+    cross_angle: float = math.pi / 4
+
+    def __post_init__(self) -> None:
+        x_min, x_max, y_min, y_max = self.pred_range
+        if not (x_min <= 0 <= x_max and y_min <= 0 <= y_max and x_min < x_max and y_min < y_max):
+            raise ConfigError(f"pred_range {self.pred_range} must be (x_min, x_max, y_min, y_max) "
+                              "around the AGENT: x_min < x_max, y_min < y_max, (0, 0) inside")
+        if self.num_scales < 1:
+            raise ConfigError(f"num_scales must be >= 1, got {self.num_scales}")
+        if not self.cross_dist > 0:
+            raise ConfigError(f"cross_dist must be > 0, got {self.cross_dist}")
+        if not 0 < self.cross_angle <= math.pi:
+            raise ConfigError(f"cross_angle must be in (0, pi], got {self.cross_angle}")

@@ -1,0 +1,119 @@
+"""Scene normalisation (SPEC §1): the AGENT-centred frame, actor histories and futures."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ssl_lanes.errors import DataError
+
+from ..constants import OBS_STEPS, TOTAL_STEPS
+from ..types import ForecastingSequence
+from .config import PreprocessConfig
+
+LAST_OBS = OBS_STEPS - 1  # step 19, the scene's "now"
+
+
+def scene_rotation(theta: float) -> np.ndarray:
+    """R(θ) = [[cos θ, −sin θ], [sin θ, cos θ]] (float64); p_scene = R(θ) (p_world − orig)."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def to_scene(points: np.ndarray, orig: np.ndarray, theta: float) -> np.ndarray:
+    """World points (..., 2) → scene frame (float64), as a complex product (x + iy − o)·e^{iθ}
+    (several times faster than an (n, 2) @ (2, 2) matmul)."""
+    z = np.ascontiguousarray(points, dtype=np.float64).view(np.complex128)
+    return ((z - complex(orig[0], orig[1])) * complex(np.cos(theta), np.sin(theta))
+            ).view(np.float64)
+
+
+def to_world(points: np.ndarray, orig: np.ndarray, theta: float) -> np.ndarray:
+    """Scene points (..., 2) → world frame: p_world = R(θ)ᵀ p_scene + orig (float64)."""
+    z = np.ascontiguousarray(points, dtype=np.float64).view(np.complex128)
+    return (z * complex(np.cos(theta), -np.sin(theta)) + complex(orig[0], orig[1])
+            ).view(np.float64)
+
+
+@dataclass(frozen=True)
+class SceneActors:
+    """The kept actors of one scene, AGENT first, in the AGENT-centred scene frame.
+
+    Shapes: A kept actors. `future` / `future_valid` are None for the test split.
+    """
+
+    orig: np.ndarray  # (2,) float64 world position of the AGENT at step 19
+    theta: float  # rotation angle of the scene frame, radians
+    track_idcs: np.ndarray  # (A,) int32 index into the sequence's tracks (AGENT = 0, first)
+    object_types: np.ndarray  # (A,) int8 ObjectType codes
+    feats: np.ndarray  # (A, 20, 3) float32 [dx, dy, valid] per observed step
+    ctrs: np.ndarray  # (A, 2) float32 position at step 19
+    future: np.ndarray | None  # (A, 30, 2) float32 positions at steps 20..49, 0 where missing
+    future_valid: np.ndarray | None  # (A, 30) bool
+
+    @property
+    def num_actors(self) -> int:
+        return int(self.track_idcs.shape[0])
+
+
+def _agent_heading_points(seq: ForecastingSequence) -> tuple[np.ndarray, np.ndarray]:
+    """AGENT positions at steps 18 and 19, or DataError naming the sequence's source."""
+    lo, hi = np.searchsorted(seq.row_track, [0, 1])
+    steps = seq.row_step[lo:hi]
+    at = np.searchsorted(steps, [LAST_OBS - 1, LAST_OBS])
+    for step, k in zip((LAST_OBS - 1, LAST_OBS), at, strict=True):
+        if k >= steps.size or steps[k] != step:
+            raise DataError(seq.source, f"AGENT track has no sample at step {step} (of "
+                            f"{seq.num_steps} timestamps); steps 18 and 19 define the scene frame")
+    return seq.xy[lo + at[0]], seq.xy[lo + at[1]]
+
+
+def normalise_scene(seq: ForecastingSequence, cfg: PreprocessConfig,
+                    with_future: bool) -> SceneActors:
+    """Scene frame, kept actors, histories and (if `with_future`) futures of one sequence.
+
+    orig = AGENT at step 19; v = p18 − p19; θ = π − atan2(v_y, v_x). Actors kept: tracks with a
+    sample at step 19 whose scene position lies in `cfg.pred_range`, in track order. History = the
+    longest run of consecutive steps ending at 19. Rows at steps beyond the stored window (≥ 20
+    without future, ≥ 50 with) are ignored. A stationary AGENT (p18 = p19) gets θ = π.
+    """
+    p18, p19 = _agent_heading_points(seq)
+    orig = np.array(p19, dtype=np.float64)
+    theta = float(np.pi - np.arctan2(p18[1] - p19[1], p18[0] - p19[0]))
+    width = TOTAL_STEPS if with_future else OBS_STEPS
+
+    tracks, steps, xy = seq.row_track, seq.row_step, seq.xy
+    inside = steps < width
+    if not inside.all():
+        tracks, steps, xy = tracks[inside], steps[inside], xy[inside]
+    pos = np.zeros((seq.num_tracks, width, 2))
+    valid = np.zeros((seq.num_tracks, width), dtype=bool)
+    pos[tracks, steps] = to_scene(xy, orig, theta)
+    valid[tracks, steps] = True
+
+    x_min, x_max, y_min, y_max = cfg.pred_range
+    now = pos[:, LAST_OBS]
+    keep = (valid[:, LAST_OBS] & (now[:, 0] >= x_min) & (now[:, 0] <= x_max)
+            & (now[:, 1] >= y_min) & (now[:, 1] <= y_max))
+    idx = np.flatnonzero(keep)
+    pos = np.take(pos, idx, axis=0)
+    valid = np.take(valid, idx, axis=0)
+
+    # run[t] = steps t..19 all valid: the history run ending at 19
+    run = np.logical_and.accumulate(valid[:, LAST_OBS::-1], axis=1)[:, ::-1]
+    hist = pos[:, :OBS_STEPS]
+    feats = np.zeros((idx.size, OBS_STEPS, 3), dtype=np.float32)
+    feats[:, 1:, :2] = (hist[:, 1:] - hist[:, :-1]) * run[:, :-1, None]
+    feats[:, :, 2] = run
+
+    future = future_valid = None
+    if with_future:
+        future_valid = np.ascontiguousarray(valid[:, OBS_STEPS:])
+        future = pos[:, OBS_STEPS:].astype(np.float32)
+    return SceneActors(
+        orig=orig, theta=theta, track_idcs=idx.astype(np.int32),
+        object_types=np.take(seq.object_types, idx).astype(np.int8),
+        feats=feats, ctrs=pos[:, LAST_OBS].astype(np.float32),
+        future=future, future_valid=future_valid,
+    )

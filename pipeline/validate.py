@@ -1,0 +1,190 @@
+"""`ssl-lanes validate ROOT`: check every forecasting CSV and map file of an Argoverse v1 root.
+
+Problems (exit code 1) are anything the readers reject: a malformed CSV, XML, JSON or npy; a
+table pair that disagrees with its XML; a truncated tarball; a duplicate sequence id; a missing
+map for a city that sequences use; no split at all. Warnings do not fail the check: lane
+references to lanes absent from the map (the released maps are pruned, so they have some and
+the readers drop them), a bbox row that does not contain its lane's centerline, a map without
+its table pair (rows are then built from the XML), a missing map no sequence uses.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ssl_lanes.errors import DataError
+
+from .argoverse import forecasting as fc
+from .argoverse import map_files as mf
+from .constants import MAP_DIR, SPLITS
+from .types import City, CityMap
+
+MAX_LISTED = 50
+
+
+@dataclass
+class ValidationReport:
+    """What `validate_root` found; `problems` and `warnings` are (file, message) pairs."""
+
+    root: str
+    sequences: dict[str, int] = field(default_factory=dict)  # valid sequences per present split
+    cities: dict[str, dict[str, int]] = field(default_factory=dict)  # split -> city -> count
+    lanes: dict[str, int] = field(default_factory=dict)  # city -> lanes of its valid map
+    problems: list[tuple[str, str]] = field(default_factory=list)
+    warnings: list[tuple[str, str]] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if self.ok else 1
+
+    def problem(self, err: DataError) -> None:
+        self.problems.append((err.path, err.problem))
+
+    def format(self, max_listed: int = MAX_LISTED) -> str:
+        """A human summary: counts per split and city, then warnings and problems (capped)."""
+        lines = [f"validate {self.root}"]
+        for split in SPLITS:
+            if split in self.sequences:
+                by_city = ", ".join(f"{c} {n}" for c, n in sorted(self.cities[split].items()))
+                lines.append(f"  {split}: {self.sequences[split]} valid sequences"
+                             + (f" ({by_city})" if by_city else ""))
+            else:
+                lines.append(f"  {split}: not present")
+        maps = ", ".join(f"{c} {n} lanes" for c, n in sorted(self.lanes.items()))
+        lines.append(f"  maps: {maps or 'none readable'}")
+        for title, items in (("warnings", self.warnings), ("problems", self.problems)):
+            if items:
+                lines.append(f"  {title} ({len(items)}):")
+                lines += [f"    {path}: {msg}" for path, msg in items[:max_listed]]
+                if len(items) > max_listed:
+                    lines.append(f"    ... and {len(items) - max_listed} more")
+        lines.append("OK" if self.ok else f"FAILED: {len(self.problems)} problem(s)")
+        return "\n".join(lines)
+
+
+def _check_split(root: Path, split: str, report: ValidationReport) -> None:
+    source = fc.split_source(root, split)
+    if source is None:
+        return
+    total = sum(map(len, fc.scan_split(root, split))) if source.is_dir() else None
+    seen: dict[int, str] = {}
+    cities: Counter[str] = Counter()
+    valid = 0
+    try:
+        with tqdm(total=total, desc=f"{split} CSVs", unit="file", disable=None,
+                  file=sys.stderr) as bar:
+            for results in fc.iter_split_results(root, split):
+                for r in results:
+                    if isinstance(r, DataError):
+                        report.problem(r)
+                    elif r.seq_id in seen:
+                        report.problems.append(
+                            (r.source, f"duplicate sequence id {r.seq_id} (also {seen[r.seq_id]})"))
+                    else:
+                        seen[r.seq_id] = r.source
+                        cities[City(r.city).value] += 1
+                        valid += 1
+                bar.update(len(results))
+    except DataError as e:  # the tarball itself is broken: stop this split
+        report.problem(e)
+    report.sequences[split] = valid
+    report.cities[split] = dict(cities)
+
+
+def _map_warnings(city_map: CityMap, xml: Path, report: ValidationReport) -> None:
+    known = city_map.row_of
+    dangling = sum(
+        sum(i not in known for i in (*s.predecessors, *s.successors))
+        + sum(i is not None and i not in known for i in (s.l_neighbor_id, s.r_neighbor_id))
+        for s in city_map.segments)
+    if dangling:
+        report.warnings.append((str(xml), f"{dangling} predecessor/successor/neighbour "
+                                          "reference(s) to lanes not in the map (ignored)"))
+    pts, off = city_map.centerline_points, city_map.centerline_offsets
+    if len(pts):
+        lo = np.minimum.reduceat(pts, off[:-1])
+        hi = np.maximum.reduceat(pts, off[:-1])
+        box = city_map.halluc_bbox
+        outside = np.flatnonzero((lo < box[:, :2]).any(axis=1) | (hi > box[:, 2:]).any(axis=1))
+        if outside.size:
+            report.warnings.append((
+                str(mf.map_paths(xml.parent, city_map.city)[2]),
+                f"{outside.size} bbox row(s) do not contain their lane's centerline, e.g. row "
+                f"{int(outside[0])} (lane {int(city_map.lane_ids[outside[0]])})"))
+
+
+def _check_map(map_dir: Path, city: City, used: bool, report: ValidationReport) -> None:
+    xml, js, npy = mf.map_paths(map_dir, city)
+    if not xml.is_file():
+        item = (str(xml), "vector map is missing"
+                + ("" if used else " (no sequence uses this city)"))
+        (report.problems if used else report.warnings).append(item)
+        return
+    segments = ids = table = None
+    try:
+        segments = mf.read_vector_map(xml)
+    except DataError as e:
+        report.problem(e)
+    present = [p.exists() for p in (js, npy)]
+    if present == [False, False]:
+        report.warnings.append((str(xml), "no table JSON/npy beside it; rows follow the XML"))
+    for path, reader in ((js, mf.read_table_index), (npy, mf.read_bbox_table)):
+        if not path.exists():
+            if any(present):
+                report.problems.append((str(path), "missing (the table JSON and bbox npy come "
+                                                   "as a pair)"))
+            continue
+        try:
+            value = reader(path)
+        except DataError as e:
+            report.problem(e)
+            continue
+        if path == js:
+            ids = value
+        else:
+            table = value
+    if segments is None or (any(present) and (ids is None or table is None)):
+        return
+    try:
+        city_map = (CityMap.from_segments(city, segments, source=str(xml)) if ids is None
+                    else mf.city_map_from_table(city, xml, segments, js, ids, npy, table))
+    except DataError as e:
+        report.problem(e)
+        return
+    report.lanes[city.value] = city_map.num_lanes
+    _map_warnings(city_map, xml, report)
+
+
+def validate_root(root: str | Path) -> ValidationReport:
+    """Check every CSV of every present split and both cities' map files under `root`."""
+    root = Path(root)
+    report = ValidationReport(root=str(root))
+    if not root.is_dir():
+        report.problems.append((str(root), "dataset root is not a folder"))
+        return report
+    for split in SPLITS:
+        _check_split(root, split, report)
+    if not report.sequences:
+        report.problems.append((str(root), "no forecasting split found (expected e.g. "
+                                           "train/data/ or forecasting_train_v1.1.tar.gz)"))
+    used = {c for by_city in report.cities.values() for c in by_city}
+    for city in City:
+        _check_map(root / MAP_DIR, city, city.value in used, report)
+    return report
+
+
+def main_validate(root: str) -> int:
+    """Validate `root`, print the summary, and return the exit code (0 clean, 1 problems)."""
+    report = validate_root(root)
+    print(report.format())
+    return report.exit_code
