@@ -45,3 +45,84 @@ maneuvers:
   successor_hops: 3           # successor chain of the start lane searched for neighbours
   figure: true                # data/maneuvers/endpoints.png
   figure_points: 20000
+
+# ---- model side: only train and evaluate depend on everything below ----
+
+# Pretext task trained with the baseline: none | mask | d2i | maneuver | success.
+pretext: none
+
+# SSL-Lanes baseline (SPEC §4): LaneGCN with 2 fuse blocks, 1,842,601 parameters.
+model:
+  n_actor: 128
+  n_map: 128
+  num_scales: 6
+  num_fuse: 2
+  num_mods: 6
+  num_preds: 30
+  m2a_dist: 12.0
+  a2a_dist: 100.0
+
+# Prediction loss (SPEC §5); the terminal weight is the same for baseline and pretext runs.
+loss:
+  cls_th: 2.0
+  cls_ignore: 0.2
+  mgn: 0.2
+  terminal_min_last: 16
+  cls_weight: 1.0
+  reg_weight: 1.0
+  terminal_weight: 1.0
+
+# Lane masking (SPEC §3.4).
+mask:
+  ratio: 0.4          # 0.3 | 0.4 | 0.5 in the paper's ablation
+  mode: lane          # lane | random
+  seg_weight: 0.7
+  ctr_weight: 0.3
+
+# Distance to intersection (SPEC §3.1).
+d2i:
+  loss: regression    # regression (1/d) | classification (1, 2, 3, 4, >= 5)
+  max_hops: 5
+
+# Maneuver classification (labels from the maneuvers stage).
+maneuver:
+  class_weights: none   # none | inverse_frequency
+
+# Success/failure end-point hypotheses (SPEC §3.3).
+success:
+  radius: 30.0
+  epsilon: 2.0
+  att_dist: 8.0
+  alpha: 2.0
+  beta: 4.0
+
+# Training (SPEC §6).
+train:
+  out: data/train
+  batch_size: 32
+  epochs: 0.0           # > 0: length in epochs; else `steps`
+  steps: 2000
+  lr: 0.001
+  lr_decay_at: 0.775    # lr → lr_after after this fraction of training
+  lr_after: 0.0001
+  pretext_weight: 1.0
+  seed: 0
+  device: auto          # auto | cpu | cuda
+  amp: false
+  num_workers: 1
+  rotation: none        # none | random | discrete12
+  fraction: 1.0
+  checkpoint_every: 200
+  log_every: 20
+  val_every: 0
+  threads: 0
+
+# Evaluation on val (SPEC §7, §8 noise).
+evaluate:
+  out: results/evaluate
+  batch_size: 32
+  noise_sigma: 0.0
+  noise_target: agents  # agents | lanes
+  noise_prob: 0.25
+  figure_scenes: 4
+  seed: 0

@@ -103,11 +103,155 @@ class ManeuverParams:
 
 
 @dataclass(frozen=True)
+class ModelConfig:
+    """`model`: SSL-Lanes architecture (SPEC §4) [ref values as defaults]."""
+
+    n_actor: int = 128
+    n_map: int = 128
+    num_scales: int = 6
+    num_fuse: int = 2
+    num_mods: int = 6
+    num_preds: int = 30
+    m2a_dist: float = 12.0
+    a2a_dist: float = 100.0
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """`loss`: prediction-loss constants and weights (SPEC §5) [ref values as defaults]."""
+
+    cls_th: float = 2.0  # max-margin only for actors whose best mode ends within this (m)
+    cls_ignore: float = 0.2  # modes within this of the best endpoint error are not pushed down (m)
+    mgn: float = 0.2  # score margin
+    terminal_min_last: int = 16  # terminal term for actors whose last valid future index ≥ this
+    cls_weight: float = 1.0
+    reg_weight: float = 1.0
+    terminal_weight: float = 1.0
+
+
+@dataclass(frozen=True)
+class MaskParams:
+    """`mask`: lane-masking pretext (SPEC §3.4)."""
+
+    ratio: float = 0.4  # m_a: fraction of each lane's nodes masked (random mode: of all nodes)
+    mode: str = "lane"  # lane | random
+    seg_weight: float = 0.7
+    ctr_weight: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("lane", "random") or not 0.0 < self.ratio < 1.0:
+            raise ConfigError("mask.mode must be lane or random and mask.ratio in (0, 1)")
+
+
+@dataclass(frozen=True)
+class D2IParams:
+    """`d2i`: distance-to-intersection pretext (SPEC §3.1)."""
+
+    loss: str = "regression"  # regression (on 1/d) | classification (bins 1, 2, 3, 4, >= 5)
+    max_hops: int = 5
+
+    def __post_init__(self) -> None:
+        if self.loss not in ("regression", "classification") or self.max_hops < 1:
+            raise ConfigError("d2i.loss must be regression or classification, max_hops >= 1")
+
+
+@dataclass(frozen=True)
+class ManeuverTaskParams:
+    """`maneuver`: maneuver-classification pretext (labels from the maneuvers stage)."""
+
+    class_weights: str = "none"  # none | inverse_frequency
+
+    def __post_init__(self) -> None:
+        if self.class_weights not in ("none", "inverse_frequency"):
+            raise ConfigError("maneuver.class_weights must be none or inverse_frequency")
+
+
+@dataclass(frozen=True)
+class SuccessParams:
+    """`success`: success/failure end-point pretext (SPEC §3.3)."""
+
+    radius: float = 30.0  # candidate nodes within this of the AGENT at step 19 (m)
+    epsilon: float = 2.0  # positive when within this of the AGENT's last valid position (m)
+    att_dist: float = 8.0  # actors → nodes attention range (m)
+    alpha: float = 2.0  # focal loss exponents
+    beta: float = 4.0
+
+
+@dataclass(frozen=True)
+class TrainParams:
+    """`train`: optimisation, data loading and checkpointing (SPEC §6)."""
+
+    out: str = "data/train"  # checkpoints and exported model
+    batch_size: int = 32  # per process
+    epochs: float = 0.0  # training length in epochs of the (fractional) train split ...
+    steps: int = 2000  # ... or in optimiser steps when epochs is 0
+    lr: float = 1e-3
+    lr_decay_at: float = 0.775  # fraction of training after which lr drops (62 of 80 epochs)
+    lr_after: float = 1e-4
+    pretext_weight: float = 1.0  # α₂; the prediction loss has α₁ = 1
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda
+    amp: bool = False  # bfloat16/float16 autocast on CUDA
+    num_workers: int = 1  # DataLoader worker processes per training process
+    rotation: str = "none"  # none | random | discrete12 (the paper's 12 × 30°)
+    fraction: float = 1.0  # train on this fraction of the train split (seeded subset)
+    checkpoint_every: int = 200  # steps
+    log_every: int = 20  # steps
+    val_every: int = 0  # steps between validation passes; 0 = only at the end
+    threads: int = 0  # torch intra-op threads per process; 0 = torch default
+
+    def __post_init__(self) -> None:
+        if self.rotation not in ("none", "random", "discrete12"):
+            raise ConfigError("train.rotation must be none, random or discrete12")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ConfigError("train.device must be auto, cpu or cuda")
+        if not 0.0 < self.fraction <= 1.0 or self.batch_size < 1:
+            raise ConfigError("train.fraction must be in (0, 1] and batch_size >= 1")
+        if self.epochs <= 0 and self.steps < 1:
+            raise ConfigError("train: set epochs > 0 or steps >= 1")
+
+
+@dataclass(frozen=True)
+class EvaluateParams:
+    """`evaluate`: Argoverse metrics on val (SPEC §7), forecasts, figure."""
+
+    out: str = "results/evaluate"
+    batch_size: int = 32
+    noise_sigma: float = 0.0  # validation-time Gaussian noise (SPEC §8); 0 = off
+    noise_target: str = "agents"  # agents | lanes
+    noise_prob: float = 0.25  # probability an agent track / lane node is perturbed
+    figure_scenes: int = 4
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.noise_target not in ("agents", "lanes"):
+            raise ConfigError("evaluate.noise_target must be agents or lanes")
+
+
+#: Pretext tasks of the paper; `none` trains the baseline.
+PRETEXT_TASKS = ("none", "mask", "d2i", "maneuver", "success")
+
+
+@dataclass(frozen=True)
 class Params:
     data: DataParams = field(default_factory=DataParams)
     synth: SynthParams = field(default_factory=SynthParams)
     preprocess: PreprocessParams = field(default_factory=PreprocessParams)
     maneuvers: ManeuverParams = field(default_factory=ManeuverParams)
+    pretext: str = "none"  # none | mask | d2i | maneuver | success
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    mask: MaskParams = field(default_factory=MaskParams)
+    d2i: D2IParams = field(default_factory=D2IParams)
+    maneuver: ManeuverTaskParams = field(default_factory=ManeuverTaskParams)
+    success: SuccessParams = field(default_factory=SuccessParams)
+    train: TrainParams = field(default_factory=TrainParams)
+    evaluate: EvaluateParams = field(default_factory=EvaluateParams)
+
+    def __post_init__(self) -> None:
+        if self.pretext not in PRETEXT_TASKS:
+            raise ConfigError(f"pretext must be one of {', '.join(PRETEXT_TASKS)}, "
+                              f"got {self.pretext!r}")
 
 
 def _check_scalar(hint: Any, value: Any, where: str) -> Any:

@@ -2,24 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-
-@dataclass(frozen=True)
-class LossConfig:
-    """Prediction-loss constants and weights [ref values as defaults]."""
-
-    cls_th: float = 2.0  # max-margin only for actors whose best mode ends within this (m)
-    cls_ignore: float = 0.2  # modes within this of the best endpoint error are not pushed down (m)
-    mgn: float = 0.2  # score margin
-    terminal_min_last: int = 16  # terminal term for actors whose last valid future index ≥ this
-    cls_weight: float = 1.0
-    reg_weight: float = 1.0
-    terminal_weight: float = 1.0
+from ssl_lanes.params import LossConfig
 
 
 def prediction_loss(reg: Tensor, cls: Tensor, future: Tensor, future_valid: Tensor,

@@ -7,11 +7,11 @@ heads live in `pretext_heads` and are left out of `inference_state_dict()`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from ssl_lanes.params import ModelConfig
 
 from .batch import SceneBatch
 from .layers import (
@@ -25,20 +25,6 @@ from .layers import (
     relation_conv,
     sparse_operator,
 )
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Architecture hyper-parameters [ref values as defaults]."""
-
-    n_actor: int = 128
-    n_map: int = 128
-    num_scales: int = 6
-    num_fuse: int = 2
-    num_mods: int = 6
-    num_preds: int = 30
-    m2a_dist: float = 12.0
-    a2a_dist: float = 100.0
 
 
 class ActorNet(nn.Module):
