@@ -1,0 +1,1 @@
+"""Pretext tasks: one small module each, plugged into the one model."""
