@@ -58,3 +58,50 @@ stages:
     metrics:
       - results/maneuvers.json:
           cache: false
+
+  train:
+    cmd: ssl-lanes train
+    deps:
+      - ${preprocess.out}/train
+      - ${preprocess.out}/val
+      - ${maneuvers.out}
+      - train
+    params:
+      - pretext
+      - model
+      - loss
+      - mask
+      - d2i
+      - maneuver
+      - success
+      - train
+    outs:
+      - ${train.out}/model.pt
+      # Kept across runs so a killed run resumes; the trainer ignores a checkpoint whose
+      # configuration or data fingerprint differs from the run's.
+      - ${train.out}/checkpoints:
+          persist: true
+          cache: false
+    metrics:
+      - results/train/metrics.json:
+          cache: false
+    plots:
+      - results/train/plots/metrics:
+          x: step
+          cache: false
+
+  evaluate:
+    cmd: ssl-lanes evaluate
+    deps:
+      - ${train.out}/model.pt
+      - ${preprocess.out}/val
+      - train
+    params:
+      - evaluate
+    outs:
+      - ${evaluate.out}/forecasts.parquet
+      - ${evaluate.out}/scenes.png:
+          cache: false
+    metrics:
+      - ${evaluate.out}/metrics.json:
+          cache: false

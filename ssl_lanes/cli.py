@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import asdict
@@ -89,6 +90,27 @@ def _cmd_maneuvers(args: argparse.Namespace, params: Params) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace, params: Params) -> int:
+    from .train.trainer import run_training
+
+    summary = run_training(params, shards_dir=params.preprocess.out,
+                           labels_dir=params.maneuvers.out, results_dir=args.results,
+                           max_steps=args.max_steps)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"train: {json.dumps(asdict(summary))}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace, params: Params) -> int:
+    from .train.evaluate import run_evaluate
+
+    model = args.model or str(Path(params.train.out) / "model.pt")
+    result = run_evaluate(model, Path(params.preprocess.out) / "val", params.evaluate,
+                          device=args.device)
+    print(f"evaluate: {json.dumps(result.metrics)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ssl-lanes", description=__doc__.splitlines()[0])
     parser.add_argument("--params", default="params.yaml",
@@ -119,6 +141,16 @@ def build_parser() -> argparse.ArgumentParser:
     man.add_argument("--root", help="dataset root, for synthetic ground truth (default: data.root)")
     man.add_argument("--metrics", help="metrics JSON file to write")
     man.set_defaults(func=_cmd_maneuvers)
+
+    tr = sub.add_parser("train", help="train the baseline + params' pretext task from the shards")
+    tr.add_argument("--results", default="results/train", help="DVCLive folder")
+    tr.add_argument("--max-steps", type=int, help="stop after this many steps (smoke tests)")
+    tr.set_defaults(func=_cmd_train)
+
+    ev = sub.add_parser("evaluate", help="Argoverse metrics of the exported model on val")
+    ev.add_argument("--model", help="exported model (default: <train.out>/model.pt)")
+    ev.add_argument("--device", default="cpu")
+    ev.set_defaults(func=_cmd_evaluate)
 
     validate = sub.add_parser("validate", help="check an Argoverse v1 dataset root")
     validate.add_argument("root", nargs="?", help="dataset root (default: params data.root)")

@@ -256,3 +256,19 @@ def test_collate_offsets_and_to() -> None:
     assert moved.actor_future_valid is not None and moved.actor_future_valid.dtype == torch.bool
     with pytest.raises(ValueError, match="future"):
         collate([scenes[0], {k: v for k, v in scenes[1].items() if not k.startswith("future")}])
+
+
+def test_mixed_precision_forward_backward() -> None:
+    """Under bfloat16 autocast (the `train.amp` path) the model runs, stays close to float32,
+    and every parameter gets a finite gradient."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(5)
+    batch = collate([random_scene(rng) for _ in range(3)])
+    net = SSLLanesNet()
+    ref = net(batch)["reg"]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net(batch)
+    err = (out["reg"].float() - ref).abs().mean()  # mean: near-tied modes may swap order
+    assert err < 0.01 * ref.abs().mean()
+    out["reg"].float().abs().mean().backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in net.parameters())

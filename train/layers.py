@@ -214,6 +214,13 @@ def relation_conv(x: Tensor, weight: Tensor, op: Tensor, op_t: Tensor, scratch: 
     """Σ_r A_r x W_rᵀ for x (N, C_in) and weight = [W_0; …; W_{R−1}] (R·C, C_in).
 
     op (N, N·R) / op_t from `sparse_operator` with op[u, v·R + r] = A_r[u, v]; `scratch` holds at
-    least N·R·C elements of x's dtype.
+    least N·R·C elements of x's dtype. Under autocast it runs in float32 (the sparse product
+    has no reduced-precision kernels everywhere), with a float32 scratch of its own.
     """
+    if torch.is_autocast_enabled(x.device.type):
+        with torch.autocast(x.device.type, enabled=False):
+            x32, w32 = x.float(), weight.float()
+            if scratch.dtype != torch.float32:
+                scratch = x32.new_empty(x32.shape[0] * w32.shape[0])
+            return _RelationConv.apply(x32, w32, op.float(), op_t.float(), scratch, num_rel)
     return _RelationConv.apply(x, weight, op, op_t, scratch, num_rel)

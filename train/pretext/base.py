@@ -1,0 +1,66 @@
+"""The pretext-task interface, shared helpers, and how a task is plugged into `SSLLanesNet`."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from ssl_lanes.params import ModelConfig, Params
+
+from ..batch import SceneBatch
+from ..layers import LinearRes
+from ..model import SSLLanesNet
+
+
+class PretextTask(nn.Module, ABC):
+    """One self-supervised task: its decoder head(s) and its loss on the model's outputs.
+
+    Per step: `mask = task.node_mask(batch, gen)`; `out = model(batch, mask)`;
+    `task.loss(batch, out, model, mask)["pretext"]` is added to the prediction loss. Attached with
+    `attach_pretext`, the task's parameters are optimised and checkpointed with the model but are
+    not part of its inference weights.
+    """
+
+    name: ClassVar[str]
+
+    @classmethod
+    @abstractmethod
+    def from_params(cls, params: Params, model_config: ModelConfig,
+                    class_counts: np.ndarray | None = None) -> PretextTask:
+        """Build the task from its `params` section."""
+
+    def node_mask(self, batch: SceneBatch, generator: torch.Generator) -> Tensor | None:
+        """(ΣN,) bool nodes whose inputs the model zeroes this step; None = no masking."""
+        return None
+
+    @abstractmethod
+    def loss(self, batch: SceneBatch, out: dict[str, Tensor], model: SSLLanesNet,
+             node_mask: Tensor | None) -> dict[str, Tensor]:
+        """{"pretext": scalar loss, plus detached diagnostics prefixed with the task name}."""
+
+
+def attach_pretext(model: SSLLanesNet, task: PretextTask | None) -> None:
+    """Register `task` as `model.pretext_heads[task.name]` (on the model's device and dtype)."""
+    if task is None:
+        return
+    ref = next(model.parameters())
+    model.pretext_heads[task.name] = task.to(device=ref.device, dtype=ref.dtype)
+
+
+def mlp_head(n_in: int, n_out: int) -> nn.Sequential:
+    """LinearRes(n_in) → plain linear n_in → n_out (the shape of LaneGCN's prediction heads)."""
+    return nn.Sequential(LinearRes(n_in, n_in), nn.Linear(n_in, n_out))
+
+
+def upcast(x: Tensor) -> Tensor:
+    """`x` in at least float32: autocast heads give bfloat16 / float16, losses are float32."""
+    return x.float() if x.dtype in (torch.float16, torch.bfloat16) else x
+
+
+def masked_mean(values: Tensor, count: Tensor) -> Tensor:
+    """values.sum() / max(count, 1): a mean that is 0, not NaN, over an empty selection."""
+    return values.sum() / count.clamp(min=1)

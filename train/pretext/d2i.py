@@ -1,0 +1,64 @@
+"""Distance to intersection (SPEC §3.1): per lane node, from its MapNet feature, the lane-level hop
+count to the nearest intersection lane (`batch.node_d2i`, −1 = unreachable)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch.nn.functional as F
+from torch import Tensor
+
+from ssl_lanes.params import ModelConfig, Params
+
+from ..batch import SceneBatch
+from ..model import SSLLanesNet
+from .base import PretextTask, masked_mean, mlp_head, upcast
+
+
+def d2i_regression_target(d2i: Tensor, max_hops: int) -> Tensor:
+    """1/d for 1 ≤ d ≤ max_hops, 0 beyond (and 0 where d < 1, which the loss leaves out)."""
+    d = d2i.double()
+    return (d >= 1) * (d <= max_hops) / d.clamp(min=1)
+
+
+def d2i_class(d2i: Tensor, max_hops: int) -> Tensor:
+    """Bins d = 1, …, max_hops − 1 and d ≥ max_hops → classes 0 … max_hops − 1 (d ≥ 1 only).
+
+    max_hops = 5 gives the paper's bins 1, 2, 3, 4, ≥ 5.
+    """
+    return d2i.clamp(1, max_hops) - 1
+
+
+class DistanceToIntersection(PretextTask):
+    """Regress 1/d (MSE) or classify the d bins (cross-entropy) of reachable non-intersection
+    nodes (d ≥ 1); intersection (d = 0) and unreachable (d = −1) nodes are not supervised."""
+
+    name = "d2i"
+
+    def __init__(self, n_map: int, loss: str = "regression", max_hops: int = 5) -> None:
+        super().__init__()
+        if loss not in ("regression", "classification"):
+            raise ValueError(f"d2i loss must be regression or classification, got {loss!r}")
+        self.kind, self.max_hops = loss, max_hops
+        self.head = mlp_head(n_map, 1 if loss == "regression" else max_hops)
+
+    @classmethod
+    def from_params(cls, params: Params, model_config: ModelConfig,
+                    class_counts: np.ndarray | None = None) -> DistanceToIntersection:
+        return cls(model_config.n_map, params.d2i.loss, params.d2i.max_hops)
+
+    def loss(self, batch: SceneBatch, out: dict[str, Tensor], model: SSLLanesNet,
+             node_mask: Tensor | None) -> dict[str, Tensor]:
+        if batch.node_d2i is None:
+            raise ValueError("the d2i task needs batch.node_d2i")
+        keep = batch.node_d2i >= 1
+        d = batch.node_d2i[keep]
+        count = keep.sum()
+        pred = upcast(self.head(out["node_feat"][keep]))
+        if self.kind == "regression":
+            target = d2i_regression_target(d, self.max_hops).to(pred.dtype)
+            loss = masked_mean((pred.squeeze(-1) - target).square(), count)
+            return {"pretext": loss, "d2i_num": count}
+        target = d2i_class(d, self.max_hops)
+        loss = F.cross_entropy(pred, target, reduction="sum") / count.clamp(min=1)
+        acc = masked_mean((pred.argmax(-1) == target).float(), count)
+        return {"pretext": loss, "d2i_acc": acc.detach(), "d2i_num": count}
