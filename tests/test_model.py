@@ -270,5 +270,5 @@ def test_mixed_precision_forward_backward() -> None:
         out = net(batch)
     err = (out["reg"].float() - ref).abs().mean()  # mean: near-tied modes may swap order
     assert err < 0.01 * ref.abs().mean()
-    out["reg"].float().abs().mean().backward()
+    (out["reg"].float().abs().mean() + out["cls"].float().mean()).backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in net.parameters())
