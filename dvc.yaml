@@ -65,6 +65,7 @@ stages:
       - ${preprocess.out}/train
       - ${preprocess.out}/val
       - ${maneuvers.out}
+      - pipeline/shards.py
       - train
     params:
       - pretext
@@ -95,13 +96,15 @@ stages:
     deps:
       - ${train.out}/model.pt
       - ${preprocess.out}/val
+      - pipeline/shards.py
       - train
     params:
       - evaluate
     outs:
       - ${evaluate.out}/forecasts.parquet
-      - ${evaluate.out}/scenes.png:
-          cache: false
     metrics:
       - ${evaluate.out}/metrics.json:
+          cache: false
+    plots:
+      - ${evaluate.out}/scenes.png:
           cache: false

@@ -103,10 +103,11 @@ def _cmd_train(args: argparse.Namespace, params: Params) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace, params: Params) -> int:
     from .train.evaluate import run_evaluate
+    from .train.trainer import pick_device
 
     model = args.model or str(Path(params.train.out) / "model.pt")
     result = run_evaluate(model, Path(params.preprocess.out) / "val", params.evaluate,
-                          device=args.device)
+                          device=pick_device(args.device))
     print(f"evaluate: {json.dumps(result.metrics)}")
     return 0
 
@@ -149,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="Argoverse metrics of the exported model on val")
     ev.add_argument("--model", help="exported model (default: <train.out>/model.pt)")
-    ev.add_argument("--device", default="cpu")
+    ev.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     ev.set_defaults(func=_cmd_evaluate)
 
     validate = sub.add_parser("validate", help="check an Argoverse v1 dataset root")

@@ -226,6 +226,8 @@ class EvaluateParams:
     def __post_init__(self) -> None:
         if self.noise_target not in ("agents", "lanes"):
             raise ConfigError("evaluate.noise_target must be agents or lanes")
+        if self.figure_scenes < 1:  # scenes.png is a declared output of the stage
+            raise ConfigError("evaluate.figure_scenes must be >= 1")
 
 
 #: Pretext tasks of the paper; `none` trains the baseline.

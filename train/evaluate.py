@@ -1,0 +1,211 @@
+"""The `evaluate` stage: Argoverse v1 metrics on val (SPEC §7), forecasts file and figure.
+
+Writes into `EvaluateParams.out`, each file atomically:
+
+- `metrics.json`: flat, sorted keys. `minADE_K`, `minFDE_K`, `MR_K`, `brier_minFDE_K` (K = 1, 6)
+  of the model and, prefixed `cv_`, of the one-mode constant-velocity baseline on the same inputs
+  (so its K = 6 values equal K = 1); `param_count` of the inference model; `num_scenes` scored
+  (AGENT future valid at all 30 steps) and `num_scenes_excluded` (the others).
+- `forecasts.parquet`: one row per scene, every scene, in input order (schema `FORECASTS_SCHEMA`).
+  All coordinates are in the **world (city) frame**, p_world = R(θ)ᵀ p_scene + orig; float32 keeps
+  them to < 1 mm at Argoverse city coordinates. Fixed writer options: same inputs, same bytes.
+- `scenes.png`: the first `figure_scenes` scenes (see `figure.plot_scenes`), if > 0.
+
+Metrics are computed in float64 from the scene-frame outputs (distances do not depend on the
+frame). `evaluate` scores the inputs as given: validation noise (SPEC §8) is the data source's
+job — `run_evaluate` reads the shards through `ShardDataset.for_evaluation`, which applies
+`EvaluateParams`' noise (σ > 0) to the inputs of the model and the baseline, never to the truth.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from ssl_lanes.errors import DataError
+from ssl_lanes.params import EvaluateParams
+
+from .batch import SceneBatch, collate, scene_to_world
+from .data import ShardDataset, make_loader
+from .figure import plot_scenes
+from .metrics import constant_velocity, scenario_metrics
+from .model import SSLLanesNet
+from .predict import Forecasts, forecast, inference_param_count, load_model
+
+FORECASTS_VERSION = "1"
+NUM_MODES, HORIZON = 6, 30
+FORECASTS_SCHEMA = pa.schema(
+    [
+        pa.field("seq_id", pa.int64(), nullable=False),
+        pa.field("city", pa.string(), nullable=False),
+        pa.field("orig", pa.list_(pa.float64(), 2), nullable=False),
+        pa.field("theta", pa.float64(), nullable=False),
+        # (6, 30, 2) row-major, world frame, modes sorted by descending probability
+        pa.field("modes", pa.list_(pa.float32(), NUM_MODES * HORIZON * 2), nullable=False),
+        pa.field("probabilities", pa.list_(pa.float32(), NUM_MODES), nullable=False),
+        # (30, 2) world frame, NaN where gt_valid is False
+        pa.field("gt", pa.list_(pa.float32(), HORIZON * 2), nullable=False),
+        pa.field("gt_valid", pa.list_(pa.bool_(), HORIZON), nullable=False),
+    ],
+    metadata={"ssl_lanes.forecasts_version": FORECASTS_VERSION, "ssl_lanes.frame": "world"},
+)
+KS = (1, 6)
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    metrics: dict[str, float | int]  # the content of metrics.json
+    metrics_path: Path
+    forecasts_path: Path
+    figure_path: Path | None
+
+
+def _batches(data: Iterable[SceneBatch | dict], batch_size: int, num_scales: int
+             ) -> Iterator[tuple[SceneBatch, list[dict] | None]]:
+    """SceneBatches pass through; scene dicts are collated `batch_size` at a time."""
+    chunk: list[dict] = []
+    for item in data:
+        if isinstance(item, SceneBatch):
+            yield item, None
+            continue
+        chunk.append(item)
+        if len(chunk) == batch_size:
+            yield collate(chunk, num_scales), chunk
+            chunk = []
+    if chunk:
+        yield collate(chunk, num_scales), chunk
+
+
+def batch_scenes(batch: SceneBatch, count: int) -> list[dict]:
+    """The first `count` scenes of a batch as scene dicts (the keys `plot_scenes` reads)."""
+    a, n = batch.actor_offsets.tolist(), batch.node_offsets.tolist()
+    out = []
+    for b in range(min(count, batch.num_scenes)):
+        actors, nodes = slice(a[b], a[b + 1]), slice(n[b], n[b + 1])
+        scene = {"feats": batch.actor_feats[actors].transpose(1, 2).cpu().numpy(),
+                 "ctrs": batch.actor_ctrs[actors].cpu().numpy(),
+                 "node_ctrs": batch.node_ctrs[nodes].cpu().numpy(),
+                 "node_feats": batch.node_feats[nodes].cpu().numpy(),
+                 "intersect": batch.node_intersect[nodes].cpu().numpy()}
+        if batch.seq_id is not None:
+            scene["seq_id"] = int(batch.seq_id[b])
+        if batch.actor_future is not None and batch.actor_future_valid is not None:
+            scene["future"] = batch.actor_future[actors].cpu().numpy()
+            scene["future_valid"] = batch.actor_future_valid[actors].cpu().numpy()
+        out.append(scene)
+    return out
+
+
+def forecasts_table(fc: Forecasts, gt: np.ndarray, gt_valid: np.ndarray) -> pa.Table:
+    """Rows of `forecasts.parquet`: `fc` plus scene-frame ground truth gt (B, 30, 2)."""
+    b = len(fc)
+    world = scene_to_world(gt, fc.orig[:, None], fc.theta[:, None])
+    gt_world = np.where(gt_valid[..., None], world, np.nan)
+
+    def fixed(values: np.ndarray, value_type: pa.DataType) -> pa.Array:
+        flat = np.ascontiguousarray(values).reshape(b, -1)
+        return pa.FixedSizeListArray.from_arrays(pa.array(flat.reshape(-1), value_type),
+                                                 flat.shape[1])
+
+    return pa.Table.from_arrays([
+        pa.array(fc.seq_id, pa.int64()), pa.array(fc.city, pa.string()),
+        fixed(fc.orig, pa.float64()), pa.array(fc.theta, pa.float64()),
+        fixed(fc.modes_world.astype(np.float32), pa.float32()),
+        fixed(fc.probabilities.astype(np.float32), pa.float32()),
+        fixed(gt_world.astype(np.float32), pa.float32()), fixed(gt_valid, pa.bool_()),
+    ], schema=FORECASTS_SCHEMA)
+
+
+def _tmp(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def evaluate(model: SSLLanesNet, data: Iterable[SceneBatch | dict], params: EvaluateParams,
+             device: str | torch.device = "cpu") -> EvalResult:
+    """Forecast every scene of `data` (a val loader of `SceneBatch`es carrying seq_id / city /
+    orig / theta, or shard scene dicts), score the AGENT against the baseline, write the files.
+
+    The model must be on `device`; it runs in eval mode without autograd (its mode is restored).
+    """
+    out = Path(params.out)
+    out.mkdir(parents=True, exist_ok=True)
+    metrics_path, forecasts_path = out / "metrics.json", out / "forecasts.parquet"
+    values: dict[str, list[np.ndarray]] = {}
+    excluded = 0
+    fig_scenes: list[dict] = []
+    fig_fc: list[Forecasts] = []
+    tmp = _tmp(forecasts_path)
+    writer = pq.ParquetWriter(tmp, FORECASTS_SCHEMA, compression="zstd", compression_level=9,
+                              use_dictionary=False)
+    try:
+        for batch, scenes in _batches(data, params.batch_size, model.config.num_scales):
+            batch = batch.to("cpu")
+            if batch.actor_future is None or batch.actor_future_valid is None:
+                raise ValueError("evaluate needs scenes with futures (train/val split)")
+            fc = forecast(model, batch, device)
+            agent = batch.agent_index
+            gt = batch.actor_future[agent].double().numpy()
+            gt_valid = batch.actor_future_valid[agent].numpy()
+            writer.write_table(forecasts_table(fc, gt, gt_valid), row_group_size=len(fc))
+
+            full = gt_valid.all(1)
+            excluded += int((~full).sum())
+            feats = batch.actor_feats[agent].transpose(1, 2).double().numpy()
+            cv = constant_velocity(feats, batch.actor_ctrs[agent].double().numpy())
+            for prefix, pred, prob in (("", fc.modes, fc.probabilities),
+                                       ("cv_", cv, np.ones(cv.shape[:2]))):
+                for k in KS:
+                    per_scene = scenario_metrics(pred[full].astype(np.float64),
+                                                 prob[full].astype(np.float64), gt[full], k)
+                    for name, v in per_scene.items():
+                        values.setdefault(f"{prefix}{name}_{k}", []).append(v)
+
+            need = params.figure_scenes - len(fig_scenes)
+            if need > 0:
+                fig_scenes += scenes[:need] if scenes is not None else batch_scenes(batch, need)
+                fig_fc.append(fc.subset(slice(0, need)))
+    except BaseException:
+        writer.close()
+        tmp.unlink(missing_ok=True)
+        raise
+    writer.close()
+    os.replace(tmp, forecasts_path)
+
+    num_scenes = sum(v.shape[0] for v in values.get("minFDE_1", []))
+    if num_scenes == 0:
+        raise ValueError("no scene with a complete AGENT future to evaluate")
+    metrics: dict[str, float | int] = {k: float(np.concatenate(v).mean())
+                                       for k, v in values.items()}
+    metrics.update(param_count=inference_param_count(model), num_scenes=num_scenes,
+                   num_scenes_excluded=excluded)
+    tmp = _tmp(metrics_path)
+    tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, metrics_path)
+
+    figure_path = None
+    if fig_scenes:
+        figure_path = plot_scenes(fig_scenes, Forecasts.concat(fig_fc), out / "scenes.png",
+                                  len(fig_scenes))
+    return EvalResult(metrics, metrics_path, forecasts_path, figure_path)
+
+
+def run_evaluate(model_path: str | Path, val_shard_dir: str | Path, params: EvaluateParams,
+                 device: str | torch.device = "cpu", num_workers: int = 0) -> EvalResult:
+    """`evaluate` of the exported model at `model_path` on every scene of the shards in
+    `val_shard_dir`, in shard order, with `params`' validation noise. Unusable shards (e.g. the
+    test split, without futures) raise `DataError`."""
+    model = load_model(model_path, device)
+    dataset = ShardDataset.for_evaluation(val_shard_dir, params, block_size=params.batch_size)
+    try:
+        return evaluate(model, make_loader(dataset, params.batch_size, num_workers), params,
+                        device)
+    except ValueError as exc:
+        raise DataError(val_shard_dir, str(exc)) from None
