@@ -4,6 +4,7 @@ sharing through a local remote, and params that must not re-run preprocessing.""
 from __future__ import annotations
 
 import filecmp
+import json
 import os
 import shutil
 import subprocess
@@ -39,18 +40,22 @@ def make_project(path: Path, **overrides: dict) -> Path:
     path.mkdir(parents=True)
     for name in ("dvc.yaml", "params.yaml", ".dvcignore"):
         shutil.copy(REPO / name, path / name)
-    shutil.copytree(REPO / "pipeline", path / "pipeline",
-                    ignore=shutil.ignore_patterns("__pycache__"))
+    for code in ("pipeline", "train"):
+        shutil.copytree(REPO / code, path / code, ignore=shutil.ignore_patterns("__pycache__"))
     params = yaml.safe_load((path / "params.yaml").read_text())
     params["synth"]["profile"] = "tiny"
     params["preprocess"]["shard_size"] = 16  # several shards per split
     params["preprocess"]["workers"] = 2
+    params["train"].update(steps=3, batch_size=8, checkpoint_every=2, log_every=1, num_workers=0)
+    params["evaluate"].update(batch_size=8, figure_scenes=2)
     for section, values in overrides.items():
         params[section].update(values)
     (path / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     run(path, "git", "init", "-q")
     run(path, "dvc", "init", "-q")
     run(path, "dvc", "config", "core.analytics", "false")
+    run(path, "git", "add", "-A")
+    run(path, "git", "commit", "-qm", "project")
     return path
 
 
@@ -66,11 +71,31 @@ def reproduced(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return project
 
 
-def test_repro_writes_shards_for_every_split(reproduced: Path) -> None:
+def test_repro_runs_the_whole_pipeline(reproduced: Path) -> None:
     for split in ("train", "val", "test"):
         parts = sorted((reproduced / "data/shards" / split).glob("part-*.parquet"))
         assert parts, split
+    for out in ("data/maneuvers/train.parquet", "data/train/model.pt",
+                "results/evaluate/forecasts.parquet", "results/evaluate/scenes.png"):
+        assert (reproduced / out).is_file(), out
+    metrics = json.loads((reproduced / "results/evaluate/metrics.json").read_text())
+    assert metrics["param_count"] == 1_842_601 and metrics["num_scenes"] > 0
+    assert "minFDE_6" in run(reproduced, "dvc", "metrics", "show")
     assert "up to date" in run(reproduced, "dvc", "status")
+    assert not (reproduced / "dvc.yaml").read_text() != (REPO / "dvc.yaml").read_text()
+
+
+def test_pretext_experiment_reruns_only_train_and_evaluate(reproduced: Path,
+                                                           tmp_path: Path) -> None:
+    project = tmp_path / "exp"
+    shutil.copytree(reproduced, project, symlinks=True)
+    run(project, "git", "add", "-A")
+    run(project, "git", "commit", "-qm", "baseline", "--allow-empty")
+    out = run(project, "dvc", "exp", "run", "-S", "pretext=d2i", "-n", "d2i")
+    ran = {line.split("'")[1] for line in out.splitlines() if line.startswith("Running stage")}
+    assert ran == {"train", "evaluate"}, out
+    table = run(project, "dvc", "exp", "show", "--no-pager", "--md")
+    assert "d2i" in table and "minFDE_6" in table
 
 
 def test_rerun_gives_byte_identical_outputs(reproduced: Path, tmp_path: Path) -> None:
@@ -91,6 +116,8 @@ def test_unrelated_param_does_not_rerun_preprocessing(reproduced: Path) -> None:
     assert "preprocess@train" in status and "synth" not in status.split("preprocess")[0]
     params["preprocess"]["cross_dist"] = 6.0
     params["preprocess"]["workers"] = 2
+    params["train"].update(steps=3, batch_size=8, checkpoint_every=2, log_every=1, num_workers=0)
+    params["evaluate"].update(batch_size=8, figure_scenes=2)
     (reproduced / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
 
 

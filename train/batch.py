@@ -8,12 +8,16 @@ Per-scene input (`collate`) is a dict of numpy arrays, scene frame, as the shard
     node_ctrs (N, 2), node_feats (N, 2), turn (N, 2), control (N,), intersect (N,)
     pre_0 … pre_{S-1}, suc_0 … suc_{S-1}, left, right   (E, 2) int (u, v): u receives from v
     lane_idcs (N,)                optional: index of each node's lane in the scene's lane list
+    d2i (N,) int                  optional: lane hops to the nearest intersection, -1 = none
+    seq_id, maneuver (int), orig (2,) float64, theta (float), city (str)   optional, per scene
 
-Scenes are concatenated in order, so every per-actor / per-node tensor is grouped by scene.
+An optional key must be in every scene or in none (ValueError otherwise). Scenes are concatenated
+in order, so every per-actor / per-node tensor is grouped by scene.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
@@ -45,6 +49,14 @@ class SceneBatch:
     actor_future: Tensor | None = None  # (ΣA, 30, 2) float
     actor_future_valid: Tensor | None = None  # (ΣA, 30) bool
     node_lane: Tensor | None = None  # (ΣN,) int64 lane index, global over the batch
+    node_d2i: Tensor | None = None  # (ΣN,) int64 lane hops to an intersection, -1 = unreachable
+    maneuver: Tensor | None = None  # (B,) int64 maneuver label, -1 = none
+    seq_id: Tensor | None = None  # (B,) int64
+    #: Scene frame → world: p_world = R(theta)ᵀ p_scene + orig (`scene_to_world`). Host-side
+    #: float64 numpy, untouched by `to` / `pin_memory` (world coordinates need float64).
+    orig: np.ndarray | None = None  # (B, 2) float64
+    theta: np.ndarray | None = None  # (B,) float64
+    city: list[str] | None = None
 
     @property
     def num_actors(self) -> int:
@@ -59,27 +71,97 @@ class SceneBatch:
         """(B,) global index of each scene's AGENT (its first actor)."""
         return self.actor_offsets[:-1]
 
-    def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> SceneBatch:
-        """Copy to `device`; `dtype`, if given, applies to the floating-point tensors only."""
-
-        def move(t: Tensor) -> Tensor:
-            cast = dtype if dtype is not None and t.is_floating_point() else None
-            return t.to(device=device, dtype=cast)
-
+    def _map_tensors(self, fn: Callable[[Tensor], Tensor]) -> SceneBatch:
         changes: dict[str, object] = {}
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, Tensor):
-                changes[f.name] = move(value)
-            elif isinstance(value, list):
-                changes[f.name] = [move(t) for t in value]
+                changes[f.name] = fn(value)
+            elif isinstance(value, list) and all(isinstance(t, Tensor) for t in value):
+                changes[f.name] = [fn(t) for t in value]
         return replace(self, **changes)
+
+    def to(self, device: torch.device | str, dtype: torch.dtype | None = None,
+           non_blocking: bool = False) -> SceneBatch:
+        """Copy to `device`; `dtype`, if given, applies to the floating-point tensors only."""
+
+        def move(t: Tensor) -> Tensor:
+            cast = dtype if dtype is not None and t.is_floating_point() else None
+            return t.to(device=device, dtype=cast, non_blocking=non_blocking)
+
+        return self._map_tensors(move)
+
+    def pin_memory(self) -> SceneBatch:
+        """Page-locked copy (called by `DataLoader(pin_memory=True)`)."""
+        return self._map_tensors(Tensor.pin_memory)
+
+    def __reduce__(self) -> tuple:
+        """Pickle the CPU tensors as one flat buffer per dtype, unpickled as views of it: a
+        DataLoader worker then hands a batch over in ~3 shared-memory segments instead of ~30
+        (each costs the receiving process ≈ 0.15 ms)."""
+        state: dict[str, object] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            state[f.name] = list(value) if isinstance(value, list) else value
+        flat: dict[torch.dtype, list[Tensor]] = {}
+        layout: list[tuple[str, int | None, torch.dtype, int, tuple[int, ...]]] = []
+        sizes: dict[torch.dtype, int] = {}
+        for name, index, t in _tensor_slots(state):
+            if t.device.type != "cpu" or t.requires_grad:
+                continue
+            start = sizes.get(t.dtype, 0)
+            layout.append((name, index, t.dtype, start, tuple(t.shape)))
+            flat.setdefault(t.dtype, []).append(t.reshape(-1))
+            sizes[t.dtype] = start + t.numel()
+            _put(state, name, index, None)
+        buffers = {dtype: torch.cat(ts) for dtype, ts in flat.items()}
+        return _unpack_batch, (state, buffers, layout)
+
+
+def _tensor_slots(state: dict[str, object]) -> list[tuple[str, int | None, Tensor]]:
+    """(field, list index or None, tensor) for every tensor of a SceneBatch's field dict."""
+    out: list[tuple[str, int | None, Tensor]] = []
+    for name, value in state.items():
+        if isinstance(value, Tensor):
+            out.append((name, None, value))
+        elif isinstance(value, list):
+            out.extend((name, i, t) for i, t in enumerate(value) if isinstance(t, Tensor))
+    return out
+
+
+def _put(state: dict[str, object], name: str, index: int | None, value: object) -> None:
+    if index is None:
+        state[name] = value
+    else:
+        state[name][index] = value  # type: ignore[index]
+
+
+def _unpack_batch(state: dict[str, object], buffers: dict[torch.dtype, Tensor],
+                  layout: list[tuple[str, int | None, torch.dtype, int, tuple[int, ...]]]
+                  ) -> SceneBatch:
+    for name, index, dtype, start, shape in layout:
+        numel = int(np.prod(shape, dtype=np.int64))
+        _put(state, name, index, buffers[dtype][start:start + numel].view(shape))
+    return SceneBatch(**state)  # type: ignore[arg-type]
+
+
+def scene_to_world(points: np.ndarray, orig: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Scene-frame points (..., 2) → world: R(theta)ᵀ p + orig; orig (..., 2) and theta (...)
+    broadcast against the points' leading dimensions (SPEC §1.6)."""
+    p = np.asarray(points, dtype=np.float64)
+    c, s = np.cos(theta), np.sin(theta)
+    x, y = p[..., 0], p[..., 1]
+    return np.stack([c * x + s * y, c * y - s * x], axis=-1) + orig
 
 
 def _offsets(counts: np.ndarray) -> np.ndarray:
     off = np.zeros(counts.shape[0] + 1, dtype=np.int64)
     np.cumsum(counts, out=off[1:])
     return off
+
+
+def _tensor(a: np.ndarray | None) -> Tensor | None:
+    return None if a is None else torch.from_numpy(a)
 
 
 def _cat(scenes: list[dict[str, np.ndarray]], key: str, dtype: type) -> Tensor:
@@ -94,6 +176,17 @@ def _edges(scenes: list[dict[str, np.ndarray]], key: str, node_off: np.ndarray) 
     return torch.from_numpy(edges)
 
 
+def _present(scenes: list[dict[str, np.ndarray]], key: str) -> bool:
+    has = [key in s for s in scenes]
+    if any(has) and not all(has):
+        raise ValueError(f"either every scene or none has a {key}")
+    return all(has)
+
+
+def _per_scene(scenes: list[dict[str, np.ndarray]], key: str, dtype: type) -> np.ndarray | None:
+    return np.array([s[key] for s in scenes], dtype=dtype) if _present(scenes, key) else None
+
+
 def collate(scenes: list[dict[str, np.ndarray]], num_scales: int = 6) -> SceneBatch:
     """Concatenate per-scene arrays (keys in the module docstring) into a `SceneBatch`."""
     num_actors = np.array([s["ctrs"].shape[0] for s in scenes])
@@ -102,11 +195,9 @@ def collate(scenes: list[dict[str, np.ndarray]], num_scales: int = 6) -> SceneBa
     scene_ids = np.arange(len(scenes))
     feats = np.concatenate([s["feats"] for s in scenes]).astype(np.float32, copy=False)
 
-    has_future = ["future" in s for s in scenes]
-    if any(has_future) and not all(has_future):
-        raise ValueError("either every scene or none has a future")
+    has_future = _present(scenes, "future")
     node_lane = None
-    if all("lane_idcs" in s for s in scenes):
+    if _present(scenes, "lane_idcs"):
         lanes = [np.asarray(s["lane_idcs"], dtype=np.int64) for s in scenes]
         lane_off = _offsets(np.array([lane.max() + 1 if lane.size else 0 for lane in lanes]))
         node_lane = torch.from_numpy(np.concatenate(lanes) + np.repeat(lane_off[:-1], num_nodes))
@@ -128,9 +219,15 @@ def collate(scenes: list[dict[str, np.ndarray]], num_scales: int = 6) -> SceneBa
         suc=[_edges(scenes, f"suc_{k}", node_off) for k in range(num_scales)],
         left=_edges(scenes, "left", node_off),
         right=_edges(scenes, "right", node_off),
-        actor_future=_cat(scenes, "future", np.float32) if all(has_future) else None,
-        actor_future_valid=_cat(scenes, "future_valid", np.bool_) if all(has_future) else None,
+        actor_future=_cat(scenes, "future", np.float32) if has_future else None,
+        actor_future_valid=_cat(scenes, "future_valid", np.bool_) if has_future else None,
         node_lane=node_lane,
+        node_d2i=_cat(scenes, "d2i", np.int64) if _present(scenes, "d2i") else None,
+        maneuver=_tensor(_per_scene(scenes, "maneuver", np.int64)),
+        seq_id=_tensor(_per_scene(scenes, "seq_id", np.int64)),
+        orig=_per_scene(scenes, "orig", np.float64),
+        theta=_per_scene(scenes, "theta", np.float64),
+        city=[str(s["city"]) for s in scenes] if _present(scenes, "city") else None,
     )
 
 

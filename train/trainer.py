@@ -33,6 +33,8 @@ from tqdm import tqdm
 from ssl_lanes.errors import DataError
 from ssl_lanes.params import Params
 
+from ..pipeline.maneuvers import read_labels
+from ..pipeline.types import Maneuver
 from .batch import SceneBatch
 from .data import ShardDataset, make_loader
 from .losses import prediction_loss
@@ -147,13 +149,13 @@ def train_step_losses(model: SSLLanesNet, task, batch: SceneBatch, params: Param
 
 @torch.no_grad()
 def validate(model: SSLLanesNet, loader, device: torch.device) -> dict[str, float]:
-    """AGENT metrics on a validation loader (K = 1 and 6)."""
+    """AGENT metrics (K = 1 and 6) over the validation scenes whose AGENT future is complete."""
     model.eval()
     preds, probs, gts = [], [], []
     for batch in loader:
         batch = batch.to(device)
         out = model(batch)
-        agent = batch.agent_index
+        agent = batch.agent_index[batch.actor_future_valid[batch.agent_index].all(dim=1)]
         preds.append(out["reg"][agent].float().cpu().numpy())
         probs.append(torch.softmax(out["cls"][agent].float(), dim=1).cpu().numpy())
         gts.append(batch.actor_future[agent].float().cpu().numpy())
@@ -192,16 +194,21 @@ def run_training(params: Params, shards_dir: str | Path, labels_dir: str | Path 
     torch.manual_seed(t.seed)
     np.random.seed(t.seed)
     random.seed(t.seed)
-    dataset = ShardDataset(shards_dir / "train", labels_dir=labels, split="train", shuffle=True,
-                           seed=t.seed, rank=ddp.rank, world_size=ddp.world,
-                           fraction=t.fraction, rotation=t.rotation)
+    label_table = read_labels(labels, "train") if labels is not None else None
+    dataset = ShardDataset.for_training(shards_dir / "train", t, labels=label_table,
+                                        rank=ddp.rank, world_size=ddp.world)
     loader = make_loader(dataset, t.batch_size, t.num_workers)
-    per_epoch = max(1, dataset.num_scenes() // t.batch_size)
+    per_epoch = dataset.num_batches(t.batch_size, t.num_workers)
+    if per_epoch == 0:
+        raise DataError(shards_dir / "train", "no training scenes (check train.fraction)")
     total = t.steps if t.epochs <= 0 else max(1, math.ceil(t.epochs * per_epoch))
 
     model = SSLLanesNet(params.model).to(device)
-    task = build_pretext(params.pretext, params, params.model,
-                         class_counts=dataset.class_counts() if labels else None)
+    class_counts = None
+    if label_table is not None:
+        codes = label_table.column("maneuver").to_numpy()
+        class_counts = np.bincount(codes[codes >= 0], minlength=len(Maneuver))
+    task = build_pretext(params.pretext, params, params.model, class_counts=class_counts)
     attach_pretext(model, task)
     model.to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=t.lr)
@@ -243,7 +250,8 @@ def run_training(params: Params, shards_dir: str | Path, labels_dir: str | Path 
 
     val_loader = None
     if ddp.main and (shards_dir / "val").exists():
-        val_set = ShardDataset(shards_dir / "val", split="val", shuffle=False)
+        val_set = ShardDataset.for_evaluation(shards_dir / "val", params.evaluate,
+                                              rank=0, world_size=1)
         val_loader = make_loader(val_set, t.batch_size, 0)
 
     start, scenes, last_loss = time.perf_counter(), 0, float("nan")
