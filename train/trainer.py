@@ -131,14 +131,35 @@ def _average_gradients(model: torch.nn.Module, world: int) -> None:
         offset += n
 
 
+def _global_prediction_total(losses: dict[str, torch.Tensor], params: Params,
+                             world: int) -> torch.Tensor:
+    """The prediction loss re-normalised by counts summed over all processes.
+
+    Each term is a local sum over a local count (violating pairs, valid steps, terminal actors).
+    Scaling it by local_count · world / global_count makes the gradient average over processes
+    equal the gradient of the one-process loss on the global batch.
+    """
+    counts = torch.stack([losses["num_cls"], losses["num_reg"], losses["num_terminal"]]).float()
+    total_counts = counts.clone()
+    dist.all_reduce(total_counts)
+    scale = counts * world / total_counts.clamp(min=1)
+    lc = params.loss
+    return (lc.cls_weight * losses["cls"] * scale[0] + lc.reg_weight * losses["reg"] * scale[1]
+            + lc.terminal_weight * losses["terminal"] * scale[2])
+
+
 def train_step_losses(model: SSLLanesNet, task, batch: SceneBatch, params: Params,
-                      generator: torch.Generator) -> dict[str, torch.Tensor]:
-    """Prediction loss + weighted pretext loss of one batch (SPEC §5)."""
+                      generator: torch.Generator, world: int = 1) -> dict[str, torch.Tensor]:
+    """Prediction loss + weighted pretext loss of one batch (SPEC §5).
+
+    With several processes the prediction loss is normalised globally (exactly the one-process
+    loss on the global batch); pretext losses keep their per-process normalisation.
+    """
     node_mask = task.node_mask(batch, generator) if task is not None else None
     out = model(batch, node_mask)
     losses = prediction_loss(out["reg"], out["cls"], batch.actor_future,
                              batch.actor_future_valid, params.loss)
-    total = losses["total"]
+    total = losses["total"] if world == 1 else _global_prediction_total(losses, params, world)
     if task is not None:
         pre = task.loss(batch, out, model, node_mask)
         losses.update(pre)
@@ -268,7 +289,7 @@ def run_training(params: Params, shards_dir: str | Path, labels_dir: str | Path 
             for group in optimizer.param_groups:
                 group["lr"] = lr
             with autocast:
-                losses = train_step_losses(model, task, batch, params, generator)
+                losses = train_step_losses(model, task, batch, params, generator, ddp.world)
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             if ddp.world > 1:
