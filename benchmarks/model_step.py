@@ -1,8 +1,10 @@
 """Time one SSLLanesNet training step and inference on an Argoverse-sized random batch.
 
     python benchmarks/model_step.py [--scenes 32] [--repeats 5] [--threads 2] [--reference]
+                                    [--shards data/shards/train]
 
-The batch: `--scenes` random scenes of 133 lanes × 9 nodes (≈ 1,200 nodes, dilated pre/suc,
+The batch: the first `--scenes` scenes of a shard folder (`--shards`, e.g. the `dense` synthetic
+profile preprocessed), or random scenes of 133 lanes × 9 nodes (≈ 1,200 nodes, dilated pre/suc,
 left/right) and ~15 actors each. Reports the median seconds of forward + backward (prediction
 loss) and of no-grad inference, and the process's peak RSS. `--reference` alternates each timed
 step with the LaneGCN-style loop implementation from tests/test_model.py on the same batch and
@@ -12,6 +14,7 @@ prints the ratio (this machine is noisy; the ratio is the comparable figure).
 from __future__ import annotations
 
 import argparse
+import itertools
 import resource
 import statistics
 import sys
@@ -22,12 +25,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ssl_lanes.pipeline.shards import iter_scenes
 from ssl_lanes.train.batch import SceneBatch, collate, random_scene
 from ssl_lanes.train.losses import prediction_loss
 from ssl_lanes.train.model import SSLLanesNet
 
 
-def make_batch(num_scenes: int, seed: int = 0) -> SceneBatch:
+def make_batch(num_scenes: int, seed: int = 0, shards: Path | None = None) -> SceneBatch:
+    if shards is not None:
+        return collate(list(itertools.islice(iter_scenes(shards), num_scenes)))
     rng = np.random.default_rng(seed)
     return collate([random_scene(rng, num_lanes=133, num_actors=int(rng.integers(10, 21)))
                     for _ in range(num_scenes)])
@@ -50,11 +56,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--reference", action="store_true")
+    parser.add_argument("--shards", type=Path, help="shard folder to take the batch from")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
-    batch = make_batch(args.scenes)
+    batch = make_batch(args.scenes, shards=args.shards)
     edges = sum(e.shape[0] for e in [*batch.pre, *batch.suc, batch.left, batch.right])
     print(f"batch: {args.scenes} scenes, {batch.num_nodes} nodes, {edges} edges, "
           f"{batch.num_actors} actors; {args.threads} threads")

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from ssl_lanes.pipeline.preprocess import PreprocessConfig, d2i_labels, preprocess_scene
 from ssl_lanes.pipeline.preprocess import lane_graph as lg
 from ssl_lanes.pipeline.preprocess.scene import normalise_scene
