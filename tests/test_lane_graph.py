@@ -8,6 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from tiny_maps import lane, make_sequence, random_city_map, random_sequence, tiny_map
+
 from ssl_lanes.pipeline.preprocess import (
     LaneGraph,
     PreprocessConfig,
@@ -17,7 +19,6 @@ from ssl_lanes.pipeline.preprocess import (
     to_scene,
 )
 from ssl_lanes.pipeline.types import City, CityMap, LaneSegment, ObjectType
-from tiny_maps import lane, make_sequence, random_city_map, random_sequence, tiny_map
 
 CFG = PreprocessConfig()
 

@@ -6,6 +6,9 @@ import math
 
 import numpy as np
 import pytest
+from tiny_maps import make_sequence, random_city_map, random_sequence
+
+from ssl_lanes.errors import ConfigError, DataError
 from ssl_lanes.pipeline.preprocess import (
     PreprocessConfig,
     normalise_scene,
@@ -14,9 +17,6 @@ from ssl_lanes.pipeline.preprocess import (
     to_world,
 )
 from ssl_lanes.pipeline.types import ForecastingSequence, ObjectType
-from tiny_maps import make_sequence, random_city_map, random_sequence
-
-from ssl_lanes.errors import ConfigError, DataError
 
 CFG = PreprocessConfig()
 STEPS = np.arange(50)

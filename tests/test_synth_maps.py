@@ -9,6 +9,7 @@ from dataclasses import fields
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
+
 from ssl_lanes.pipeline.synth.roads import RoadProfile, generate_city, road_profile
 from ssl_lanes.pipeline.types import City, CityMap, LaneSegment, TurnDirection
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+
 from ssl_lanes.pipeline.constants import AV_TRACK_ID, TOTAL_STEPS
 from ssl_lanes.pipeline.types import (
     City,
