@@ -101,7 +101,7 @@ train:
   out: data/train
   batch_size: 32
   epochs: 0.0           # > 0: length in epochs; else `steps`
-  steps: 2000
+  steps: 1000
   lr: 0.001
   lr_decay_at: 0.775    # lr → lr_after after this fraction of training
   lr_after: 0.0001
@@ -112,7 +112,7 @@ train:
   num_workers: 1
   rotation: none        # none | random | discrete12
   fraction: 1.0
-  checkpoint_every: 200
+  checkpoint_every: 100
   log_every: 20
   val_every: 0
   threads: 0

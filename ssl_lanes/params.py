@@ -184,7 +184,7 @@ class TrainParams:
     out: str = "data/train"  # checkpoints and exported model
     batch_size: int = 32  # per process
     epochs: float = 0.0  # training length in epochs of the (fractional) train split ...
-    steps: int = 2000  # ... or in optimiser steps when epochs is 0
+    steps: int = 1000  # ... or in optimiser steps when epochs is 0
     lr: float = 1e-3
     lr_decay_at: float = 0.775  # fraction of training after which lr drops (62 of 80 epochs)
     lr_after: float = 1e-4
@@ -195,7 +195,7 @@ class TrainParams:
     num_workers: int = 1  # DataLoader worker processes per training process
     rotation: str = "none"  # none | random | discrete12 (the paper's 12 × 30°)
     fraction: float = 1.0  # train on this fraction of the train split (seeded subset)
-    checkpoint_every: int = 200  # steps
+    checkpoint_every: int = 100  # steps
     log_every: int = 20  # steps
     val_every: int = 0  # steps between validation passes; 0 = only at the end
     threads: int = 0  # torch intra-op threads per process; 0 = torch default
