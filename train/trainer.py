@@ -157,8 +157,8 @@ def train_step_losses(model: SSLLanesNet, task, batch: SceneBatch, params: Param
     """
     node_mask = task.node_mask(batch, generator) if task is not None else None
     out = model(batch, node_mask)
-    losses = prediction_loss(out["reg"], out["cls"], batch.actor_future,
-                             batch.actor_future_valid, params.loss)
+    losses = prediction_loss(out["reg"].float(), out["cls"].float(), batch.actor_future,
+                             batch.actor_future_valid, params.loss)  # float32 under autocast
     total = losses["total"] if world == 1 else _global_prediction_total(losses, params, world)
     if task is not None:
         pre = task.loss(batch, out, model, node_mask)
@@ -238,13 +238,12 @@ def run_training(params: Params, shards_dir: str | Path, labels_dir: str | Path 
     step, epoch, batch_in_epoch, resumed_from = 0, 0, 0, 0
     key = fingerprint(params, shards_dir, labels)
     if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         if ckpt.get("fingerprint") == key:
             model.load_state_dict(ckpt["model"])
             optimizer.load_state_dict(ckpt["optimizer"])
             step, epoch, batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
-            generator.set_state(ckpt["generator"].to(generator.device)
-                                if device.type == "cpu" else ckpt["generator"])
+            generator.set_state(ckpt["generator"])
             _set_rng_state(ckpt["rng"])
             resumed_from = step
 
