@@ -1,1 +1,2 @@
-"""ssl-lanes."""
+"""Data side: Argoverse v1 readers, the synthetic dataset, preprocessing into Parquet shards,
+maneuver labels."""

@@ -1,1 +1,1 @@
-"""ssl-lanes."""
+"""Model side: batches, the SSL-Lanes baseline, pretext tasks, training, evaluation."""
