@@ -1,6 +1,6 @@
 """Loader scenes/s (ShardDataset + collate) next to model scenes/s (SSLLanesNet fwd + bwd).
 
-    python benchmarks/loader.py [--root /tmp/bench/root] [--shards /tmp/bench/shards]
+    python benchmarks/loader.py [--root DIR] [--shards DIR]   (default: a scratch folder)
                                 [--batch 32] [--threads 2] [--model-batches 4]
 
 Generates the `dense` synthetic root (400 train scenes) and preprocesses its train split with
@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -73,8 +74,9 @@ def model_rate(batches: list[SceneBatch]) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--root", type=Path, default=Path("/tmp/bench/root"))
-    parser.add_argument("--shards", type=Path, default=Path("/tmp/bench/shards"))
+    scratch = Path(tempfile.gettempdir()) / "ssl-lanes-bench"
+    parser.add_argument("--root", type=Path, default=scratch / "root")
+    parser.add_argument("--shards", type=Path, default=scratch / "shards")
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--model-batches", type=int, default=4)

@@ -3,7 +3,7 @@
 Prints scenes/s/core end to end (CSV parse + compute + Parquet write, one process) with the phase
 breakdown, and shard bytes/scene. Targets (issue 3): >= 150 scenes/s/core, <= 30 KB/scene.
 
-    python benchmarks/preprocess.py [--root /tmp/bench/dense] [--scenes 2000] [--repeats 3]
+    python benchmarks/preprocess.py [--root DIR] [--scenes 2000] [--repeats 3]
 """
 
 from __future__ import annotations
