@@ -44,7 +44,7 @@ stages:
             cache: false
 
   maneuvers:
-    cmd: ssl-lanes maneuvers --metrics results/maneuvers.json
+    cmd: ssl-lanes maneuvers --metrics results/maneuvers.json --report results/maneuvers_report.json
     deps:
       - ${preprocess.out}/train
       - ${preprocess.out}/val
@@ -55,6 +55,8 @@ stages:
       - maneuvers
     outs:
       - ${maneuvers.out}
+      - results/maneuvers_report.json:  # per-split counts, confusion matrices, recall
+          cache: false
     metrics:
       - results/maneuvers.json:
           cache: false

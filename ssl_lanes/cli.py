@@ -70,6 +70,17 @@ def _cmd_preprocess(args: argparse.Namespace, params: Params) -> int:
     return 0
 
 
+def _maneuver_summary(metrics: dict) -> dict:
+    """The few numbers worth a column in `dvc exp show`; the full report goes elsewhere."""
+    out = {"fit_seconds": metrics["fit_seconds"], "seconds": metrics["seconds"]}
+    for split, m in metrics["splits"].items():
+        out[f"{split}_labelled"] = m["labelled"]
+        if "agreement" in m:
+            out[f"{split}_agreement"] = m["agreement"]["accuracy"]
+            out[f"{split}_majority_baseline"] = m["agreement"]["majority_baseline"]
+    return out
+
+
 def _cmd_maneuvers(args: argparse.Namespace, params: Params) -> int:
     from .pipeline.maneuvers import run_maneuvers
 
@@ -79,14 +90,16 @@ def _cmd_maneuvers(args: argparse.Namespace, params: Params) -> int:
         dataset_root=args.root or params.data.root,
         params=params.maneuvers,
     )
+    summary = _maneuver_summary(metrics)
     if args.metrics:
-        _write_json(args.metrics, metrics)
+        _write_json(args.metrics, summary)
+    if args.report:
+        _write_json(args.report, metrics)
     for split in ("train", "val"):
-        agreement = metrics.get(split, {}).get("agreement")
-        if agreement:
+        if f"{split}_agreement" in summary:
             print(f"maneuvers {split}: agreement with synthetic ground truth "
-                  f"{agreement['accuracy']:.4f} "
-                  f"(majority class {agreement['majority_baseline']:.4f})")
+                  f"{summary[f'{split}_agreement']:.4f} "
+                  f"(majority class {summary[f'{split}_majority_baseline']:.4f})")
     return 0
 
 
@@ -140,7 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
     man.add_argument("--shards", help="shard folder (default: params preprocess.out)")
     man.add_argument("--out", help="label folder (default: params maneuvers.out)")
     man.add_argument("--root", help="dataset root, for synthetic ground truth (default: data.root)")
-    man.add_argument("--metrics", help="metrics JSON file to write")
+    man.add_argument("--metrics", help="summary metrics JSON (agreement, timings)")
+    man.add_argument("--report", help="full report JSON (counts, confusion matrices, params)")
     man.set_defaults(func=_cmd_maneuvers)
 
     tr = sub.add_parser("train", help="train the baseline + params' pretext task from the shards")
