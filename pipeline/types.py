@@ -161,6 +161,9 @@ class CityMap:
     pre_rows: np.ndarray = field(init=False)  # pre_rows[pre_offsets[r]:pre_offsets[r + 1]]
     suc_offsets: np.ndarray = field(init=False)
     suc_rows: np.ndarray = field(init=False)
+    #: Largest width + height of a lane's table bbox: growing a query box by this much catches
+    #: every lane whose centerline could reach the box in any rotated frame.
+    max_lane_extent: float = field(init=False)
 
     def __post_init__(self) -> None:
         segs = self.segments
@@ -182,7 +185,9 @@ class CityMap:
                                for s in segs], dtype=np.int32)
         self.pre_offsets, self.pre_rows = self._csr([s.predecessors for s in segs])
         self.suc_offsets, self.suc_rows = self._csr([s.successors for s in segs])
-        self.halluc_bbox = np.asarray(self.halluc_bbox, dtype=np.float64).reshape(-1, 4)
+        self.halluc_bbox = b = np.asarray(self.halluc_bbox, dtype=np.float64).reshape(-1, 4)
+        extent = b[:, 2] - b[:, 0] + b[:, 3] - b[:, 1]
+        self.max_lane_extent = float(extent.max()) if b.size else 0.0
 
     def _csr(self, lists: Sequence[tuple[int, ...]]) -> tuple[np.ndarray, np.ndarray]:
         rows = [[self.row_of[i] for i in ids if i in self.row_of] for ids in lists]

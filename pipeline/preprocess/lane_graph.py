@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,27 +56,6 @@ class LaneGraph:
 
 # --- lane query -------------------------------------------------------------------------------
 
-_MARGINS: dict[int, tuple[np.ndarray, float]] = {}  # id(map) -> (its bbox table, margin)
-
-
-def _query_margin(city_map: CityMap) -> float:
-    """Max over the map of a lane's table-bbox width + height (cached per live map object).
-
-    If a lane's scene-frame centerline bbox meets pred_range at q, every centerline point lies
-    within that bbox's diagonal of q, and the diagonal is at most the world bbox's width + height;
-    so the lane's table bbox meets the world bbox of pred_range grown by this margin.
-    """
-    box = city_map.halluc_bbox
-    hit = _MARGINS.get(id(city_map))
-    if hit is not None and hit[0] is box:
-        return hit[1]
-    margin = float((box[:, 2] - box[:, 0] + box[:, 3] - box[:, 1]).max()) if box.size else 0.0
-    if hit is None:  # forget the entry when the map dies, before its id can be reused
-        weakref.finalize(city_map, _MARGINS.pop, id(city_map), None)
-    _MARGINS[id(city_map)] = (box, margin)
-    return margin
-
-
 def _lanes_in_range(city_map: CityMap, orig: np.ndarray, theta: float,
                     cfg: PreprocessConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows (ascending) of lanes whose scene-frame centerline bbox overlaps pred_range, their
@@ -85,8 +63,11 @@ def _lanes_in_range(city_map: CityMap, orig: np.ndarray, theta: float,
     x_min, x_max, y_min, y_max = cfg.pred_range
     corners = to_world(np.array([[x_min, y_min], [x_min, y_max], [x_max, y_min], [x_max, y_max]]),
                        orig, theta)
-    lo = corners.min(axis=0) - _query_margin(city_map)
-    hi = corners.max(axis=0) + _query_margin(city_map)
+    # If a lane's scene-frame centerline bbox meets pred_range at q, every centerline point lies
+    # within that bbox's diagonal of q, at most the table bbox's width + height: so the lane's
+    # table bbox meets the world bbox of pred_range grown by the map's largest such extent.
+    lo = corners.min(axis=0) - city_map.max_lane_extent
+    hi = corners.max(axis=0) + city_map.max_lane_extent
     rows = city_map.rows_in_box(lo[0], lo[1], hi[0], hi[1])
     offsets = city_map.centerline_offsets
     starts = offsets[rows]
