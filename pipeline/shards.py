@@ -233,6 +233,12 @@ def check_schema(path: str | Path, pf: pq.ParquetFile) -> None:
                               f"{SCHEMA_VERSION}: re-run preprocessing")
 
 
+def read_row_group(pf: pq.ParquetFile, index: int, columns: Sequence[str] | None = None
+                   ) -> ShardRows:
+    """Row group `index` of an open shard, columnar (`columns`: None = all)."""
+    return _columnar(pf.read_row_group(index, columns=columns))
+
+
 def iter_shard(path: str | Path, columns: Sequence[str] | None = None) -> Iterator[ShardRows]:
     """The row groups of one shard file (optionally only some array columns)."""
     try:
@@ -245,7 +251,7 @@ def iter_shard(path: str | Path, columns: Sequence[str] | None = None) -> Iterat
         wanted = [f.name for f in SCALAR_FIELDS] + [c for c in columns if c not in
                                                      {f.name for f in SCALAR_FIELDS}]
     for i in range(pf.num_row_groups):
-        yield _columnar(pf.read_row_group(i, columns=wanted))
+        yield read_row_group(pf, i, wanted)
 
 
 def shard_paths(folder: str | Path) -> list[Path]:

@@ -63,8 +63,8 @@ from ssl_lanes.pipeline.shards import (
     NUM_SCALES,
     SCALAR_FIELDS,
     ShardRows,
-    _columnar,
     check_schema,
+    read_row_group,
     shard_paths,
 )
 
@@ -316,7 +316,7 @@ class ShardDataset(IterableDataset):
         unit = self.units[u]
         if unit.path not in files:
             files[unit.path] = pq.ParquetFile(self.paths[unit.path])
-        data = _columnar(files[unit.path].read_row_group(unit.row_group, columns=self.columns))
+        data = read_row_group(files[unit.path], unit.row_group, self.columns)
         if self.rotation == "none":
             return data, None
         draw = uniform_hash(unit.seq_ids, self.seed, epoch, _ROTATION)
