@@ -42,7 +42,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -54,6 +53,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from ssl_lanes.errors import DataError
+from ssl_lanes.files import atomic_write, atomic_write_json
 from ssl_lanes.params import ManeuverParams
 
 from .constants import SPLITS
@@ -486,19 +486,6 @@ def _check_train(scan: SplitScan, where: str | Path) -> None:
 # outputs
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def _json_bytes(obj: object) -> bytes:
-    return (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
-
-
 def labels_table(scan: SplitScan, labels: np.ndarray, groups: np.ndarray) -> pa.Table:
     order = np.argsort(scan.seq_id, kind="stable")
     e = scan.endpoint[order].astype(np.float32)
@@ -510,13 +497,9 @@ def labels_table(scan: SplitScan, labels: np.ndarray, groups: np.ndarray) -> pa.
 
 
 def _write_parquet(path: Path, table: pa.Table) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        pq.write_table(table, tmp, compression="zstd", compression_level=3, use_dictionary=False,
-                       write_statistics=False, row_group_size=max(1, table.num_rows))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic_write(path, lambda f: pq.write_table(
+        table, f, compression="zstd", compression_level=3, use_dictionary=False,
+        write_statistics=False, row_group_size=max(1, table.num_rows)))
 
 
 def read_labels(out_dir: str | Path, split: str) -> pa.Table:
@@ -633,12 +616,7 @@ def _figure(path: Path, scan: SplitScan, labels: np.ndarray, model: ManeuverMode
         ax2.set_ylabel("true (ground_truth.csv)")
         ax2.set_title(f"train agreement: accuracy {confusion['accuracy']}", fontsize=9)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        fig.savefig(tmp, format="png", metadata={"Software": None})
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic_write(path, lambda f: fig.savefig(f, format="png", metadata={"Software": None}))
 
 
 def run_maneuvers(shards_dir: str | Path, out_dir: str | Path,
@@ -681,11 +659,11 @@ def run_maneuvers(shards_dir: str | Path, out_dir: str | Path,
         if split == "train":
             train_labels, train_agreement = labels, m.get("agreement")
 
-    _atomic_write(out / CENTRES_FILE, _json_bytes(model.centres_json()))
+    atomic_write_json(out / CENTRES_FILE, model.centres_json())
     report = dict(model.report)
     report["train_scenes"] = len(scans["train"])
     report["train_assigned"] = metrics["splits"]["train"]["counts"]
-    _atomic_write(out / FIT_REPORT_FILE, _json_bytes(report))
+    atomic_write_json(out / FIT_REPORT_FILE, report)
     if params.figure:
         _figure(out / FIGURE_FILE, scans["train"], train_labels, model, params, train_agreement)
     metrics["params"] = asdict(params)

@@ -16,6 +16,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from .errors import SSLLanesError
+from .files import atomic_write_json
 from .params import Params, load_params
 
 
@@ -43,14 +44,6 @@ def _cmd_validate(args: argparse.Namespace, params: Params) -> int:
     return main_validate(args.root or params.data.root)
 
 
-def _write_json(path: str | Path, data: dict) -> None:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    tmp.replace(p)
-
-
 def _cmd_preprocess(args: argparse.Namespace, params: Params) -> int:
     from .pipeline.preprocess.stage import preprocess_split
 
@@ -66,7 +59,7 @@ def _cmd_preprocess(args: argparse.Namespace, params: Params) -> int:
             print(f"preprocess {split}: skipped {len(report.skipped)} sequence(s), listed in "
                   f"{Path(p.out) / split / 'report.json'}")
         if args.metrics:
-            _write_json(Path(args.metrics) / f"{split}.json", metrics)
+            atomic_write_json(Path(args.metrics) / f"{split}.json", metrics)
     return 0
 
 
@@ -92,9 +85,9 @@ def _cmd_maneuvers(args: argparse.Namespace, params: Params) -> int:
     )
     summary = _maneuver_summary(metrics)
     if args.metrics:
-        _write_json(args.metrics, summary)
+        atomic_write_json(args.metrics, summary)
     if args.report:
-        _write_json(args.report, metrics)
+        atomic_write_json(args.report, metrics)
     for split in ("train", "val"):
         if f"{split}_agreement" in summary:
             print(f"maneuvers {split}: agreement with synthetic ground truth "

@@ -19,7 +19,6 @@ job — `run_evaluate` reads the shards through `ShardDataset.for_evaluation`, w
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -31,6 +30,7 @@ import pyarrow.parquet as pq
 import torch
 
 from ssl_lanes.errors import DataError
+from ssl_lanes.files import atomic_write_json
 from ssl_lanes.params import EvaluateParams
 
 from .batch import SceneBatch, collate, scene_to_world
@@ -186,9 +186,7 @@ def evaluate(model: SSLLanesNet, data: Iterable[SceneBatch | dict], params: Eval
                                        for k, v in values.items()}
     metrics.update(param_count=inference_param_count(model), num_scenes=num_scenes,
                    num_scenes_excluded=excluded)
-    tmp = _tmp(metrics_path)
-    tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, metrics_path)
+    atomic_write_json(metrics_path, metrics)
 
     figure_path = None
     if fig_scenes:

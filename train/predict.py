@@ -14,7 +14,6 @@ the forecaster only, without pretext heads, loadable with `weights_only=True`.
 from __future__ import annotations
 
 import contextlib
-import os
 import pickle
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
@@ -24,6 +23,7 @@ import numpy as np
 import torch
 
 from ssl_lanes.errors import DataError
+from ssl_lanes.files import atomic_write
 from ssl_lanes.params import ModelConfig
 
 from .batch import SceneBatch, collate, scene_to_world
@@ -47,13 +47,7 @@ def export_model(model: SSLLanesNet, path: str | Path) -> Path:
     payload = {"format": MODEL_FORMAT, "version": MODEL_VERSION,
                "model_config": asdict(model.config), "state_dict": state,
                "param_count": inference_param_count(model)}
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return atomic_write(path, lambda f: torch.save(payload, f))
 
 
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> SSLLanesNet:

@@ -31,6 +31,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from ssl_lanes.errors import DataError
+from ssl_lanes.files import atomic_write
 from ssl_lanes.params import Params
 
 from ..pipeline.maneuvers import read_labels
@@ -108,13 +109,6 @@ def _set_rng_state(state: dict) -> None:
     random.setstate(state["python"])
     if state.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _atomic_save(obj: object, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def _average_gradients(model: torch.nn.Module, world: int) -> None:
@@ -263,10 +257,11 @@ def run_training(params: Params, shards_dir: str | Path, labels_dir: str | Path 
 
     def save_checkpoint() -> None:
         if ddp.main:
-            _atomic_save({"fingerprint": key, "model": model.state_dict(),
-                          "optimizer": optimizer.state_dict(), "step": step, "epoch": epoch,
-                          "batch_in_epoch": batch_in_epoch, "generator": generator.get_state(),
-                          "rng": _rng_state()}, ckpt_path)
+            state = {"fingerprint": key, "model": model.state_dict(),
+                     "optimizer": optimizer.state_dict(), "step": step, "epoch": epoch,
+                     "batch_in_epoch": batch_in_epoch, "generator": generator.get_state(),
+                     "rng": _rng_state()}
+            atomic_write(ckpt_path, lambda f: torch.save(state, f))
 
     val_loader = None
     if ddp.main and (shards_dir / "val").exists():

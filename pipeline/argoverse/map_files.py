@@ -10,18 +10,16 @@ Writers produce deterministic bytes and replace their target atomically. Rasters
 from __future__ import annotations
 
 import json
-import os
-import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from functools import lru_cache
 from math import isfinite
 from pathlib import Path
-from typing import BinaryIO
 from xml.parsers import expat
 
 import numpy as np
 
 from ssl_lanes.errors import DataError
+from ssl_lanes.files import atomic_write
 
 from ..constants import halluc_bbox_name, tableidx_name, vector_map_name
 from ..types import City, CityMap, LaneSegment, TurnDirection
@@ -31,19 +29,6 @@ _SINGLE_TAGS = ("has_traffic_control", "turn_direction", "is_intersection",
 _LIST_TAGS = ("predecessor", "successor")
 _BOOLS = {"True": True, "False": False}
 _TURNS = {t.name: t for t in TurnDirection}
-
-
-def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> None:
-    """Call `write(binary_file)` on a temp file beside `path`, then rename it onto `path`."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
-    try:
-        with open(tmp, "xb") as f:  # unlike mkstemp, honours the umask (no 0600 files)
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 # ---------------------------------------------------------------------------------------------
