@@ -28,6 +28,7 @@ from ssl_lanes.errors import ConfigError
 from ..argoverse.forecasting import write_forecasting_csv
 from ..argoverse.map_files import write_map_files
 from ..constants import MAP_DIR, OBS_STEPS, SPLIT_DIRS, SPLIT_STEPS, SPLITS
+from ..preprocess.arrays import concat_ranges
 from ..types import City, CityMap, Maneuver
 from .roads import generate_city, road_profile
 from .traffic import TrafficGenerator, traffic_profile
@@ -86,8 +87,9 @@ def _density(city_map: CityMap, step19: np.ndarray) -> tuple[int, int]:
     rows = city_map.rows_near(centre[0], centre[1], 100.0)
     nodes = 0
     if rows.size:
-        pts = np.concatenate([city_map.centerline(r) for r in rows])
-        lens = np.diff(city_map.centerline_offsets)[rows]
+        starts = city_map.centerline_offsets[rows]
+        lens = city_map.centerline_offsets[rows + 1] - starts
+        pts = np.take(city_map.centerline_points, concat_ranges(starts, lens), axis=0)
         mids = (pts[1:] + pts[:-1]) / 2
         keep = np.ones(len(mids), dtype=bool)
         keep[np.cumsum(lens)[:-1] - 1] = False  # drop pairs that straddle two lanes
