@@ -27,7 +27,8 @@ lanes overlap where they fork or merge, and an AGENT on either branch followed i
 `lane_change` output column holds the rule's result for every scene with a full future (lateral
 scenes too, for inspection); `maneuver` is LANE_CHANGE only where the scene is also longitudinal.
 
-Outputs (each written atomically; same shards and params → identical bytes):
+Outputs (the folder is written as one unit: built under a temporary name, then swapped in;
+same shards and params → identical bytes):
     OUT/centres.json        the fitted centres with their names and codes (reloadable model)
     OUT/fit_report.json     group sizes, sample sizes, seed, size limits, cluster sizes
     OUT/<split>.parquet     seq_id int64, maneuver int8, group int8, endpoint_x/y float32,
@@ -53,7 +54,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from ssl_lanes.errors import DataError
-from ssl_lanes.files import atomic_write, atomic_write_json
+from ssl_lanes.files import atomic_folder, atomic_write, atomic_write_json
 from ssl_lanes.params import ManeuverParams
 
 from .constants import SPLITS
@@ -639,33 +640,34 @@ def run_maneuvers(shards_dir: str | Path, out_dir: str | Path,
     if dataset_root is not None and (Path(dataset_root) / GROUND_TRUTH_FILE).exists():
         truth = read_ground_truth(Path(dataset_root) / GROUND_TRUTH_FILE)
 
-    out.mkdir(parents=True, exist_ok=True)
     metrics: dict = {"fit_seconds": model.fit_seconds, "scan_seconds": round(scan_seconds, 3),
                      "splits": {}}
-    train_labels, train_agreement = None, None
-    for split, scan in scans.items():
-        labels, groups = model.assign(scan.endpoint, scan.lane_change)
-        _write_parquet(out / f"{split}.parquet", labels_table(scan, labels, groups))
-        m: dict = {"scenes": len(scan), "labelled": int((labels >= 0).sum()),
-                   "counts": _counts(labels),
-                   "groups": {GROUP_NAMES[g]: int((groups == g).sum()) for g in (0, 1)},
-                   "lane_change_rule": int(scan.lane_change.sum())}
-        if truth is not None and split != "test":
-            known = truth.get(split, {})
-            true = np.array([known.get(int(s), NONE) for s in scan.seq_id], dtype=np.int64)
-            m["missing_ground_truth"] = int((true == NONE).sum())
-            m["agreement"] = agreement(true, labels)
-        metrics["splits"][split] = m
-        if split == "train":
-            train_labels, train_agreement = labels, m.get("agreement")
+    with atomic_folder(out) as tmp:  # the label folder is one unit: old or new, never a mix
+        train_labels, train_agreement = None, None
+        for split, scan in scans.items():
+            labels, groups = model.assign(scan.endpoint, scan.lane_change)
+            _write_parquet(tmp / f"{split}.parquet", labels_table(scan, labels, groups))
+            m: dict = {"scenes": len(scan), "labelled": int((labels >= 0).sum()),
+                       "counts": _counts(labels),
+                       "groups": {GROUP_NAMES[g]: int((groups == g).sum()) for g in (0, 1)},
+                       "lane_change_rule": int(scan.lane_change.sum())}
+            if truth is not None and split != "test":
+                known = truth.get(split, {})
+                true = np.array([known.get(int(s), NONE) for s in scan.seq_id], dtype=np.int64)
+                m["missing_ground_truth"] = int((true == NONE).sum())
+                m["agreement"] = agreement(true, labels)
+            metrics["splits"][split] = m
+            if split == "train":
+                train_labels, train_agreement = labels, m.get("agreement")
 
-    atomic_write_json(out / CENTRES_FILE, model.centres_json())
-    report = dict(model.report)
-    report["train_scenes"] = len(scans["train"])
-    report["train_assigned"] = metrics["splits"]["train"]["counts"]
-    atomic_write_json(out / FIT_REPORT_FILE, report)
-    if params.figure:
-        _figure(out / FIGURE_FILE, scans["train"], train_labels, model, params, train_agreement)
+        atomic_write_json(tmp / CENTRES_FILE, model.centres_json())
+        report = dict(model.report)
+        report["train_scenes"] = len(scans["train"])
+        report["train_assigned"] = metrics["splits"]["train"]["counts"]
+        atomic_write_json(tmp / FIT_REPORT_FILE, report)
+        if params.figure:
+            _figure(tmp / FIGURE_FILE, scans["train"], train_labels, model, params,
+                    train_agreement)
     metrics["params"] = asdict(params)
     metrics["seconds"] = round(time.perf_counter() - start, 3)
     return metrics

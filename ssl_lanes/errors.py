@@ -21,5 +21,26 @@ class DataError(SSLLanesError):
         return (type(self), (self.path, self.problem))
 
 
+class MapError(DataError):
+    """A map file (vector-map XML, table JSON, bbox npy) is missing, malformed or inconsistent.
+
+    Not a per-sequence problem: every sequence of the city depends on it, so `on_error: skip`
+    does not skip it.
+    """
+
+
 class ConfigError(SSLLanesError):
     """params.yaml or a command-line option is invalid."""
+
+
+class OutputBusy(SSLLanesError):
+    """Another live process holds the exclusive lock of an output this command would write."""
+
+    def __init__(self, path: str | Path, holder: str) -> None:
+        self.path = str(path)
+        self.holder = holder
+        super().__init__(f"{self.path}: being written by another process ({holder}); "
+                         "wait for it to finish or stop it")
+
+    def __reduce__(self) -> tuple:
+        return (type(self), (self.path, self.holder))

@@ -4,8 +4,10 @@ The parent process streams raw CSV bytes (folder in id order, tarball in archive
 them into shards of `shard_size` sequences and hands each shard to a worker process, with at
 most two shards per worker in flight so memory stays bounded whatever the split size. Workers
 parse maps once each (cached), parse `row_group_size` CSVs per pyarrow call, and stream row
-groups into their shard file. The split folder is built under a temporary name and renamed at
-the end: a killed run leaves no partial output, and a re-run writes identical bytes.
+groups into their shard file. The split folder is built under a temporary name and swapped in
+at the end (`ssl_lanes.files.atomic_folder`): the path holds the complete old or the complete new
+split at every instant, a killed run leaves no partial output, a re-run writes identical bytes,
+and a second run into the same output exits with one line naming the first.
 """
 
 from __future__ import annotations
@@ -14,7 +16,6 @@ import json
 import math
 import multiprocessing as mp
 import os
-import shutil
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -26,6 +27,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ssl_lanes.errors import DataError
+from ssl_lanes.files import atomic_folder
 from ssl_lanes.params import PreprocessParams
 
 from ..argoverse.dataset import ArgoverseDataset
@@ -153,13 +155,16 @@ def preprocess_split(root: str | Path, split: str, params: PreprocessParams,
     if dataset.split_source(split) is None:
         raise DataError(root, f"no {split} split (neither its CSV folder nor its tarball)")
     out = Path(params.out) / split
-    out.parent.mkdir(parents=True, exist_ok=True)
-    for stale in out.parent.glob(f".{out.name}.tmp-*"):  # left by a killed run
-        shutil.rmtree(stale, ignore_errors=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    tmp.mkdir()
-    job = _Job(str(root), split, str(tmp), params)
     workers = workers or params.workers or os.cpu_count() or 1
+    with atomic_folder(out) as tmp:  # one writer; the path holds the old or the new split
+        report = _preprocess_into(tmp, root, split, params, workers, progress)
+    return report
+
+
+def _preprocess_into(tmp: Path, root: str | Path, split: str, params: PreprocessParams,
+                     workers: int, progress: bool) -> SplitReport:
+    """Write the shards and report.json of `split` into the (empty) folder `tmp`."""
+    job = _Job(str(root), split, str(tmp), params)
     start = time.perf_counter()
     results: list[ShardResult] = []
     bar = tqdm(desc=f"preprocess {split}", unit="scene", disable=not progress, smoothing=0.05)
@@ -180,9 +185,6 @@ def preprocess_split(root: str | Path, split: str, params: PreprocessParams,
                 while pending:
                     results.append(pending.popleft().get())
                     bar.update(results[-1].scenes + len(results[-1].skipped))
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     finally:
         bar.close()
     results.sort(key=lambda r: r.index)
@@ -194,6 +196,4 @@ def preprocess_split(root: str | Path, split: str, params: PreprocessParams,
         shard_bytes=sum(p.stat().st_size for p in tmp.glob("part-*.parquet")),
     )
     (tmp / REPORT_FILE).write_text(json.dumps(report.deterministic(), indent=2) + "\n")
-    shutil.rmtree(out, ignore_errors=True)
-    os.replace(tmp, out)
     return report

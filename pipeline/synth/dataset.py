@@ -6,7 +6,8 @@
     ROOT/ground_truth.csv     per sequence: split, seq_id, city, the AGENT's true maneuver
 
 Every sequence draws from its own seed (root seed, split, index), so the bytes do not depend on
-the number of worker processes. The root is built under a temporary name and renamed at the end.
+the number of worker processes. The root is built under a temporary name and swapped in at the end
+(`ssl_lanes.files.atomic_folder`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
-import shutil
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -24,6 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ssl_lanes.errors import ConfigError
+from ssl_lanes.files import atomic_folder
 
 from ..argoverse.forecasting import write_forecasting_csv
 from ..argoverse.map_files import write_map_files
@@ -189,18 +190,8 @@ def generate_dataset(out: str | Path, profile: str = "default", seed: int = 0,
     n.update({k: v for k, v in (counts or {}).items() if v is not None})
     start = time.perf_counter()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    for stale in out.parent.glob(f".{out.name}.tmp-*"):  # left by a killed run
-        shutil.rmtree(stale, ignore_errors=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    for split in SPLITS:
-        (tmp / SPLIT_DIRS[split]).mkdir(parents=True)
-
-    try:
+    with atomic_folder(out) as tmp:  # one writer; the path holds the old or the new root
+        for split in SPLITS:
+            (tmp / SPLIT_DIRS[split]).mkdir(parents=True)
         summary = _generate_into(tmp, out, profile, seed, preset, n, workers, start)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    shutil.rmtree(out, ignore_errors=True)
-    os.replace(tmp, out)
     return summary
