@@ -70,7 +70,8 @@ loss:
   terminal_min_last: 16
   cls_weight: 1.0
   reg_weight: 1.0
-  terminal_weight: 1.0
+  terminal_weight: 1.0  # 0 = the paper's baseline (the reference used it in pretext runs only)
+  min_last_step: 1      # actors whose last valid future step is below this are left out
 
 # Lane masking (SPEC §3.4).
 mask:
@@ -78,15 +79,19 @@ mask:
   mode: lane          # lane | random
   seg_weight: 0.7
   ctr_weight: 0.3
+  ctr_units: range    # range (metres / 100) | metres (the literal rule: centre MSE ~10³ m²)
+  head: linear        # linear (the paper's Θ_ss) | mlp (LinearRes + linear)
 
 # Distance to intersection (SPEC §3.1).
 d2i:
   loss: regression    # regression (1/d) | classification (1, 2, 3, 4, >= 5)
   max_hops: 5
+  head: linear        # linear (the paper's Θ_ss) | mlp (LinearRes + linear)
 
 # Maneuver classification (labels from the maneuvers stage).
 maneuver:
   class_weights: none   # none | inverse_frequency
+  head: linear          # linear (the paper's Θ_ss) | mlp (LinearRes + linear)
 
 # Success/failure end-point hypotheses (SPEC §3.3).
 success:
@@ -95,6 +100,8 @@ success:
   att_dist: 8.0
   alpha: 2.0
   beta: 4.0
+  positives: anywhere   # anywhere: every node near the AGENT's end (the reference) | radius
+  head: linear          # linear (the paper's Θ_ss) | mlp (LinearRes + linear)
 
 # Training (SPEC §6).
 train:

@@ -10,13 +10,17 @@ import dataclasses
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import yaml
 
 from .errors import ConfigError
 
 T = TypeVar("T")
+
+#: A pretext task's decoder: `linear` (the paper's linear transformation Θ_ss; the reference's one
+#: `nn.Linear`) or `mlp` (LinearRes + linear, the shape of LaneGCN's prediction heads).
+HeadKind = Literal["linear", "mlp"]
 
 
 @dataclass(frozen=True)
@@ -127,6 +131,9 @@ class LossConfig:
     cls_weight: float = 1.0
     reg_weight: float = 1.0
     terminal_weight: float = 1.0
+    #: Actors whose last valid future step index is below this are left out of the prediction
+    #: loss (1, the reference: an actor seen at future step 0 only has nothing to regress).
+    min_last_step: int = 1
 
 
 @dataclass(frozen=True)
@@ -137,6 +144,11 @@ class MaskParams:
     mode: str = "lane"  # lane | random
     seg_weight: float = 0.7
     ctr_weight: float = 0.3
+    #: Units of the reconstructed centres: `range` (scene-frame metres / 100, the ±100 m crop ≈ ±1,
+    #: like the segment vectors) or `metres` (the literal rule: an MSE of ~10³ m² that dominates
+    #: the total loss).
+    ctr_units: Literal["range", "metres"] = "range"
+    head: HeadKind = "linear"
 
     def __post_init__(self) -> None:
         if self.mode not in ("lane", "random") or not 0.0 < self.ratio < 1.0:
@@ -149,6 +161,7 @@ class D2IParams:
 
     loss: str = "regression"  # regression (on 1/d) | classification (bins 1, 2, 3, 4, >= 5)
     max_hops: int = 5
+    head: HeadKind = "linear"
 
     def __post_init__(self) -> None:
         if self.loss not in ("regression", "classification") or self.max_hops < 1:
@@ -160,6 +173,7 @@ class ManeuverTaskParams:
     """`maneuver`: maneuver-classification pretext (labels from the maneuvers stage)."""
 
     class_weights: str = "none"  # none | inverse_frequency
+    head: HeadKind = "linear"
 
     def __post_init__(self) -> None:
         if self.class_weights not in ("none", "inverse_frequency"):
@@ -175,6 +189,10 @@ class SuccessParams:
     att_dist: float = 8.0  # actors → nodes attention range (m)
     alpha: float = 2.0  # focal loss exponents
     beta: float = 4.0
+    #: `anywhere`: every node within epsilon of the AGENT's end is a positive, however far from
+    #: the AGENT (the reference); `radius`: only candidates within `radius` can be positives.
+    positives: Literal["anywhere", "radius"] = "anywhere"
+    head: HeadKind = "linear"
 
 
 @dataclass(frozen=True)
@@ -264,14 +282,21 @@ def _check_scalar(hint: Any, value: Any, where: str) -> Any:
             raise ConfigError(f"{where}: expected a list of {len(items)} values, got {value!r}")
         return tuple(_check_scalar(t, v, where) for t, v in zip(items, value, strict=True))
     args = typing.get_args(hint) or (hint,)
+    if typing.get_origin(hint) is Literal:
+        args = (hint,)
     if value is None and type(None) in args:
         return None
     for t in args:
+        if typing.get_origin(t) is Literal:
+            if value in typing.get_args(t) and type(value) is not bool:
+                return value
+            continue
         if t is float and isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
         if t in (int, str, bool) and type(value) is t:
             return value
-    names = " | ".join(getattr(t, "__name__", str(t)) for t in args)
+    names = " | ".join(" | ".join(map(str, typing.get_args(t))) if typing.get_origin(t) is Literal
+                       else getattr(t, "__name__", str(t)) for t in args)
     raise ConfigError(f"{where}: expected {names}, got {value!r}")
 
 

@@ -101,3 +101,16 @@ def test_focal_loss_by_hand() -> None:
     soft = focal_loss(torch.tensor([1.0]), torch.tensor([0.9]))
     hard = focal_loss(torch.tensor([1.0]), torch.tensor([0.0]))
     assert soft.item() == pytest.approx(0.1**4 * hard.item())
+
+
+def test_actor_seen_at_future_step_zero_only_is_left_out() -> None:
+    """An actor whose only valid future step is step 0 adds nothing (the reference's rule);
+    `min_last_step=0` keeps it: one more valid step, its error in the regression term."""
+    reg, cls, future, valid = _example()
+    reg[2] = _offset(0, 3.0).expand(3, T, 2)  # 3 m off: smooth-L1 2.5 at its one valid step
+    valid[2, 0] = True
+    base = prediction_loss(reg, cls, future, valid, LossConfig(terminal_min_last=2))
+    assert base["num_reg"].item() == 10 and base["reg"].item() == pytest.approx(4.5 / 10)
+    kept = prediction_loss(reg, cls, future, valid, LossConfig(terminal_min_last=2,
+                                                               min_last_step=0))
+    assert kept["num_reg"].item() == 11 and kept["reg"].item() == pytest.approx(7.0 / 11)

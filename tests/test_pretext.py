@@ -99,7 +99,10 @@ def test_build_every_task() -> None:
                          class_counts=np.array([10, 20, 30, 0, 40, 0]))
     assert isinstance(task, ManeuverClassification) and task.class_weight is not None
     cls = build_pretext("d2i", Params(d2i=D2IParams(loss="classification")), params.model)
-    assert isinstance(cls, DistanceToIntersection) and cls.head[-1].out_features == 5
+    assert isinstance(cls, DistanceToIntersection) and cls.head.out_features == 5
+    mlp = build_pretext("d2i", Params(d2i=D2IParams(loss="classification", head="mlp")),
+                        params.model)
+    assert isinstance(mlp, DistanceToIntersection) and mlp.head[-1].out_features == 5
     mask = build_pretext("mask", Params(mask=MaskParams(ratio=0.3, mode="random")), params.model)
     assert isinstance(mask, LaneMasking) and (mask.ratio, mask.mode) == (0.3, "random")
 
@@ -181,10 +184,14 @@ def test_masked_inputs_zeroed_and_targets_original(model: SSLLanesNet) -> None:
     target_seg, target_ctr = feats[mask], ctrs[mask]  # the original, non-zero values
     assert (target_seg.abs().sum(1) > 0).all()
     seg = F.mse_loss(task.seg(node), target_seg)
-    ctr = F.mse_loss(task.ctr(node), target_ctr)
+    ctr = F.mse_loss(task.ctr(node), target_ctr / 100.0)  # default units: the ±100 m range
     torch.testing.assert_close(got["mask_seg"], seg)
     torch.testing.assert_close(got["mask_ctr"], ctr)
     torch.testing.assert_close(got["pretext"], 0.7 * seg + 0.3 * ctr)
+    metres = LaneMasking(128, ctr_units="metres").double()
+    metres.load_state_dict(task.state_dict())
+    torch.testing.assert_close(metres.loss(batch, out, model, mask)["mask_ctr"],
+                               F.mse_loss(task.ctr(node), target_ctr))
     zero_target = F.mse_loss(task.seg(node), torch.zeros_like(target_seg))
     assert not torch.isclose(got["mask_seg"], zero_target)
     assert int(got["mask_num"]) == int(mask.sum())
@@ -267,26 +274,55 @@ def test_success_candidates_per_scene() -> None:
         _hand_scene((0, 0), (0, -28), [(100, 0), (5, 5), (50, 50), (0, -29)], last_valid=14),
         _hand_scene((200, 0), (205, 2), [(0, 0), (190, 0), (205, 3)]),
     ]
-    cand, target = success_targets(collate(scenes), radius=30.0, epsilon=2.0)
-    assert cand.tolist() == [0, 2, 4, 6, 8, 9]
-    assert target.tolist() == [1, 0, 0, 1, 0, 1]
+    for positives in ("anywhere", "radius"):  # no node beyond the radius is near a goal here
+        cand, target = success_targets(collate(scenes), 30.0, 2.0, positives)
+        assert cand.tolist() == [0, 2, 4, 6, 8, 9]
+        assert target.tolist() == [1, 0, 0, 1, 0, 1]
 
     rng = np.random.default_rng(3)
     random = [random_scene(rng, num_lanes=int(k), num_actors=3, extent=40.0)
               for k in (5, 0, 9, 3)]
     batch = collate(random)
+    for positives in ("anywhere", "radius"):
+        cand, target = success_targets(batch, 30.0, 2.0, positives)
+        want_cand, want_target = [], []
+        for s, scene in enumerate(random):  # per-scene loop, local → global indices
+            valid = np.flatnonzero(scene["future_valid"][0])
+            if valid.size == 0:
+                continue
+            end = scene["future"][0, valid[-1]]
+            near = np.linalg.norm(scene["node_ctrs"] - scene["ctrs"][0], axis=1) <= 30.0
+            goal = np.linalg.norm(scene["node_ctrs"] - end, axis=1) <= 2.0
+            local = np.flatnonzero(near | goal if positives == "anywhere" else near)
+            want_cand += (local + int(batch.node_offsets[s])).tolist()
+            want_target += goal[local].tolist()
+        assert cand.tolist() == want_cand and target.tolist() == want_target
+
+
+def test_success_goal_beyond_the_radius_is_a_positive() -> None:
+    """A fast AGENT ends 45 m away: its goal nodes lie outside the 30 m disc and are still its
+    positives (the reference's rule); `positives="radius"` drops them, leaving none."""
+    batch = collate([_hand_scene((0, 0), (45, 0), [(10, 0), (44.5, 0), (46, 1), (80, 0)])])
     cand, target = success_targets(batch, 30.0, 2.0)
-    want_cand, want_target = [], []
-    for s, scene in enumerate(random):  # per-scene loop, local → global indices
-        valid = np.flatnonzero(scene["future_valid"][0])
-        if valid.size == 0:
-            continue
-        end = scene["future"][0, valid[-1]]
-        near = np.linalg.norm(scene["node_ctrs"] - scene["ctrs"][0], axis=1) <= 30.0
-        local = np.flatnonzero(near)
-        want_cand += (local + int(batch.node_offsets[s])).tolist()
-        want_target += (np.linalg.norm(scene["node_ctrs"][local] - end, axis=1) <= 2.0).tolist()
-    assert cand.tolist() == want_cand and target.tolist() == want_target
+    assert cand.tolist() == [0, 1, 2] and target.tolist() == [0, 1, 1]
+    cand, target = success_targets(batch, 30.0, 2.0, "radius")
+    assert cand.tolist() == [0] and target.tolist() == [0]
+
+
+@pytest.mark.parametrize(("name", "linear", "mlp"), [
+    ("mask", 2 * (128 * 2 + 2), 2 * (128 * 2 + 2 + 2 * 128 * 128 + 4 * 128)),
+    ("d2i", 128 + 1, 128 + 1 + 2 * 128 * 128 + 4 * 128),
+    ("maneuver", 6 * 129, 6 * 129 + 2 * 128 * 128 + 4 * 128),
+])
+def test_heads_are_the_papers_linear_map_or_an_mlp(name: str, linear: int, mlp: int) -> None:
+    """linear: Θ_ss is one linear map (weights + bias); mlp adds a LinearRes (two bias-free
+    128 × 128 linears, each with a GroupNorm of 2 × 128 parameters)."""
+    def count(head: str) -> int:
+        params = Params(mask=MaskParams(head=head), d2i=D2IParams(head=head),
+                        maneuver=ManeuverTaskParams(head=head))
+        task = build_pretext(name, params, params.model, class_counts=np.ones(NUM_MANEUVERS))
+        return sum(p.numel() for p in task.parameters())
+    assert (count("linear"), count("mlp")) == (linear, mlp)
 
 
 def test_success_focal_by_hand(model: SSLLanesNet) -> None:

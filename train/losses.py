@@ -13,8 +13,9 @@ def prediction_loss(reg: Tensor, cls: Tensor, future: Tensor, future_valid: Tens
                     config: LossConfig | None = None) -> dict[str, Tensor]:
     """Max-margin score loss + smooth-L1 regression of the best mode + terminal smooth-L1.
 
-    reg (A, M, T, 2), cls (A, M), future (A, T, 2), future_valid (A, T) bool; actors without a
-    valid future step are ignored. The best mode has the smallest error at the actor's last valid
+    reg (A, M, T, 2), cls (A, M), future (A, T, 2), future_valid (A, T) bool; actors whose last
+    valid future step index is below `min_last_step` (1: seen at future step 0 only, or never) are
+    ignored, as in the reference. The best mode has the smallest error at the actor's last valid
     step (ties: the earlier mode). Returns `cls`, `reg`, `terminal`, `total` (weighted sum) and the
     normalisers `num_cls` (violating pairs), `num_reg` (valid steps), `num_terminal` (actors).
     Smooth-L1 (β = 1) is summed over x and y.
@@ -22,7 +23,7 @@ def prediction_loss(reg: Tensor, cls: Tensor, future: Tensor, future_valid: Tens
     cfg = config or LossConfig()
     steps = torch.arange(future.shape[1], device=future.device)
     last = torch.where(future_valid, steps, -1).amax(1)
-    keep = last >= 0
+    keep = last >= max(cfg.min_last_step, 0)
     reg, cls, future, future_valid, last = (
         reg[keep], cls[keep], future[keep], future_valid[keep], last[keep])
     rows = torch.arange(reg.shape[0], device=reg.device)

@@ -56,6 +56,16 @@ def mlp_head(n_in: int, n_out: int) -> nn.Sequential:
     return nn.Sequential(LinearRes(n_in, n_in), nn.Linear(n_in, n_out))
 
 
+def decoder(n_in: int, n_out: int, kind: str = "linear") -> nn.Module:
+    """A task's decoder: `linear`, the paper's linear transformation Θ_ss (one `nn.Linear`, as
+    in the reference), or `mlp` (`mlp_head`)."""
+    if kind == "linear":
+        return nn.Linear(n_in, n_out)
+    if kind == "mlp":
+        return mlp_head(n_in, n_out)
+    raise ValueError(f"pretext head must be linear or mlp, got {kind!r}")
+
+
 def upcast(x: Tensor) -> Tensor:
     """`x` in at least float32: autocast heads give bfloat16 / float16, losses are float32."""
     return x.float() if x.dtype in (torch.float16, torch.bfloat16) else x

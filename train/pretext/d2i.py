@@ -11,7 +11,7 @@ from ssl_lanes.params import ModelConfig, Params
 
 from ..batch import SceneBatch
 from ..model import SSLLanesNet
-from .base import PretextTask, masked_mean, mlp_head, upcast
+from .base import PretextTask, decoder, masked_mean, upcast
 
 
 def d2i_regression_target(d2i: Tensor, max_hops: int) -> Tensor:
@@ -34,17 +34,19 @@ class DistanceToIntersection(PretextTask):
 
     name = "d2i"
 
-    def __init__(self, n_map: int, loss: str = "regression", max_hops: int = 5) -> None:
+    def __init__(self, n_map: int, loss: str = "regression", max_hops: int = 5,
+                 head: str = "linear") -> None:
         super().__init__()
         if loss not in ("regression", "classification"):
             raise ValueError(f"d2i loss must be regression or classification, got {loss!r}")
         self.kind, self.max_hops = loss, max_hops
-        self.head = mlp_head(n_map, 1 if loss == "regression" else max_hops)
+        self.head = decoder(n_map, 1 if loss == "regression" else max_hops, head)
 
     @classmethod
     def from_params(cls, params: Params, model_config: ModelConfig,
                     class_counts: np.ndarray | None = None) -> DistanceToIntersection:
-        return cls(model_config.n_map, params.d2i.loss, params.d2i.max_hops)
+        p = params.d2i
+        return cls(model_config.n_map, p.loss, p.max_hops, p.head)
 
     def loss(self, batch: SceneBatch, out: dict[str, Tensor], model: SSLLanesNet,
              node_mask: Tensor | None) -> dict[str, Tensor]:

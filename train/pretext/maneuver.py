@@ -13,7 +13,7 @@ from ssl_lanes.pipeline.types import Maneuver
 
 from ..batch import SceneBatch
 from ..model import SSLLanesNet
-from .base import PretextTask, mlp_head, upcast
+from .base import PretextTask, decoder, upcast
 
 NUM_MANEUVERS = len(Maneuver)
 
@@ -34,9 +34,10 @@ class ManeuverClassification(PretextTask):
 
     name = "maneuver"
 
-    def __init__(self, n_actor: int, class_weight: Tensor | None = None) -> None:
+    def __init__(self, n_actor: int, class_weight: Tensor | None = None,
+                 head: str = "linear") -> None:
         super().__init__()
-        self.head = mlp_head(n_actor, NUM_MANEUVERS)
+        self.head = decoder(n_actor, NUM_MANEUVERS, head)
         self.register_buffer("class_weight", class_weight, persistent=False)
 
     @classmethod
@@ -47,7 +48,7 @@ class ManeuverClassification(PretextTask):
             if class_counts is None:
                 raise ValueError("maneuver.class_weights inverse_frequency needs class_counts")
             weight = inverse_frequency_weights(class_counts)
-        return cls(model_config.n_actor, weight)
+        return cls(model_config.n_actor, weight, params.maneuver.head)
 
     def loss(self, batch: SceneBatch, out: dict[str, Tensor], model: SSLLanesNet,
              node_mask: Tensor | None) -> dict[str, Tensor]:

@@ -10,7 +10,11 @@ from ssl_lanes.params import ModelConfig, Params
 
 from ..batch import SceneBatch
 from ..model import SSLLanesNet
-from .base import PretextTask, masked_mean, mlp_head, upcast
+from .base import PretextTask, decoder, masked_mean, upcast
+
+#: Metres per unit of the reconstructed centres in `ctr_units: range`: the half-width of the
+#: ±100 m scene crop, so centres lie in about [−1, 1] like the segment vectors.
+RANGE_METRES = 100.0
 
 #: Added to ratio·n before the floor, so that a product float rounding puts just below an integer
 #: (0.57 · 100 = 56.99…) still counts as that integer.
@@ -41,26 +45,32 @@ class LaneMasking(PretextTask):
 
     mode "lane": ⌊ratio · n⌋ nodes of every lane (needs `batch.node_lane`); "random": ⌊ratio · n⌋
     nodes of every scene, whatever their lane. Loss = seg_weight · MSE(segment) + ctr_weight ·
-    MSE(centre) over the masked nodes (mean over nodes and x, y), against the original inputs.
+    MSE(centre) over the masked nodes (mean over nodes and x, y), against the original inputs;
+    with ctr_units "range" the centre error is measured in units of `RANGE_METRES` (the literal
+    rule, "metres", gives a centre MSE of ~10³ m² against a prediction loss of ~5).
     """
 
     name = "mask"
 
     def __init__(self, n_map: int, ratio: float = 0.4, mode: str = "lane",
-                 seg_weight: float = 0.7, ctr_weight: float = 0.3) -> None:
+                 seg_weight: float = 0.7, ctr_weight: float = 0.3, ctr_units: str = "range",
+                 head: str = "linear") -> None:
         super().__init__()
-        if mode not in ("lane", "random"):
-            raise ValueError(f"mask mode must be lane or random, got {mode!r}")
+        if mode not in ("lane", "random") or ctr_units not in ("range", "metres"):
+            raise ValueError(f"mask mode must be lane or random, ctr_units range or metres, "
+                             f"got {mode!r}, {ctr_units!r}")
         self.ratio, self.mode = ratio, mode
         self.seg_weight, self.ctr_weight = seg_weight, ctr_weight
-        self.seg = mlp_head(n_map, 2)
-        self.ctr = mlp_head(n_map, 2)
+        self.ctr_scale = 1.0 / RANGE_METRES if ctr_units == "range" else 1.0
+        self.seg = decoder(n_map, 2, head)
+        self.ctr = decoder(n_map, 2, head)
 
     @classmethod
     def from_params(cls, params: Params, model_config: ModelConfig,
                     class_counts: np.ndarray | None = None) -> LaneMasking:
         p = params.mask
-        return cls(model_config.n_map, p.ratio, p.mode, p.seg_weight, p.ctr_weight)
+        return cls(model_config.n_map, p.ratio, p.mode, p.seg_weight, p.ctr_weight, p.ctr_units,
+                   p.head)
 
     def node_mask(self, batch: SceneBatch, generator: torch.Generator) -> Tensor:
         if self.mode == "random":
@@ -76,7 +86,7 @@ class LaneMasking(PretextTask):
         feat = out["node_feat"][node_mask]
         count = node_mask.sum()
         seg_err = upcast(self.seg(feat)) - batch.node_feats[node_mask]
-        ctr_err = upcast(self.ctr(feat)) - batch.node_ctrs[node_mask]
+        ctr_err = upcast(self.ctr(feat)) - batch.node_ctrs[node_mask] * self.ctr_scale
         seg = masked_mean(seg_err.square(), 2 * count)
         ctr = masked_mean(ctr_err.square(), 2 * count)
         return {"pretext": self.seg_weight * seg + self.ctr_weight * ctr,
