@@ -65,7 +65,7 @@ CENTRES_FILE = "centres.json"
 FIT_REPORT_FILE = "fit_report.json"
 FIGURE_FILE = "endpoints.png"
 GROUND_TRUTH_FILE = "ground_truth.csv"
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"  # 2: the `truth` column
 
 NONE = -1  # label / group of a scene without a full AGENT future
 GROUP_LONGITUDINAL, GROUP_LATERAL = 0, 1
@@ -86,7 +86,9 @@ OUTPUT_SCHEMA = pa.schema(
      pa.field("group", pa.int8(), nullable=False),
      pa.field("endpoint_x", pa.float32(), nullable=False),
      pa.field("endpoint_y", pa.float32(), nullable=False),
-     pa.field("lane_change", pa.bool_(), nullable=False)],
+     pa.field("lane_change", pa.bool_(), nullable=False),
+     # the generator's true maneuver where the root has ground_truth.csv (synthetic), else -1
+     pa.field("truth", pa.int8(), nullable=False)],
     metadata={"ssl_lanes.maneuvers_version": FORMAT_VERSION},
 )
 
@@ -487,13 +489,17 @@ def _check_train(scan: SplitScan, where: str | Path) -> None:
 # outputs
 
 
-def labels_table(scan: SplitScan, labels: np.ndarray, groups: np.ndarray) -> pa.Table:
+def labels_table(scan: SplitScan, labels: np.ndarray, groups: np.ndarray,
+                 truth: np.ndarray | None = None) -> pa.Table:
+    """The split's output table, sorted by seq_id; `truth` (per scan row, -1 = unknown)."""
     order = np.argsort(scan.seq_id, kind="stable")
     e = scan.endpoint[order].astype(np.float32)
+    truth = np.full(len(scan), NONE) if truth is None else truth
     return pa.Table.from_arrays(
         [pa.array(scan.seq_id[order], pa.int64()), pa.array(labels[order], pa.int8()),
          pa.array(groups[order], pa.int8()), pa.array(e[:, 0], pa.float32()),
-         pa.array(e[:, 1], pa.float32()), pa.array(scan.lane_change[order], pa.bool_())],
+         pa.array(e[:, 1], pa.float32()), pa.array(scan.lane_change[order], pa.bool_()),
+         pa.array(truth[order], pa.int8())],
         schema=OUTPUT_SCHEMA)
 
 
@@ -646,14 +652,16 @@ def run_maneuvers(shards_dir: str | Path, out_dir: str | Path,
         train_labels, train_agreement = None, None
         for split, scan in scans.items():
             labels, groups = model.assign(scan.endpoint, scan.lane_change)
-            _write_parquet(tmp / f"{split}.parquet", labels_table(scan, labels, groups))
+            true = None
+            if truth is not None:
+                known = truth.get(split, {})
+                true = np.array([known.get(int(s), NONE) for s in scan.seq_id], dtype=np.int64)
+            _write_parquet(tmp / f"{split}.parquet", labels_table(scan, labels, groups, true))
             m: dict = {"scenes": len(scan), "labelled": int((labels >= 0).sum()),
                        "counts": _counts(labels),
                        "groups": {GROUP_NAMES[g]: int((groups == g).sum()) for g in (0, 1)},
                        "lane_change_rule": int(scan.lane_change.sum())}
-            if truth is not None and split != "test":
-                known = truth.get(split, {})
-                true = np.array([known.get(int(s), NONE) for s in scan.seq_id], dtype=np.int64)
+            if true is not None and split != "test":
                 m["missing_ground_truth"] = int((true == NONE).sum())
                 m["agreement"] = agreement(true, labels)
             metrics["splits"][split] = m

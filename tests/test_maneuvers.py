@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import math
 import shutil
 from pathlib import Path
@@ -421,6 +422,24 @@ def test_stage_writes_sorted_labels_for_every_scene(tiny: tuple[Path, Path],
         assert t["maneuver"] == _brute_force(end.astype(np.float64), lc, model)
         assert min(t["maneuver"]) >= 0
     assert metrics["splits"]["test"]["counts"]["none"] == metrics["splits"]["test"]["scenes"]
+
+
+def test_truth_column_is_the_generators_ground_truth(tiny: tuple[Path, Path],
+                                                    run: tuple[Path, dict]) -> None:
+    root, _ = tiny
+    out, _ = run
+    with (root / "ground_truth.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    for split in ("train", "val", "test"):
+        t = read_labels(out, split).to_pydict()
+        want = {int(r["seq_id"]): CLASS_NAMES.index(r["maneuver"]) for r in rows
+                if r["split"] == split}
+        assert t["truth"] == [want.get(s, -1) for s in t["seq_id"]]
+        assert split == "test" or min(t["truth"]) >= 0
+    bare = run_maneuvers(tiny[1], out.parent / "no_truth", None, ManeuverParams(n_init=4),
+                         progress=False)
+    assert "agreement" not in bare["splits"]["val"]
+    assert set(read_labels(out.parent / "no_truth", "val").column("truth").to_pylist()) == {-1}
 
 
 def test_stage_fit_matches_fit_maneuvers(tiny: tuple[Path, Path], run: tuple[Path, dict]) -> None:
