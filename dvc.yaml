@@ -1,16 +1,32 @@
 # ssl-lanes pipeline. `dvc repro` runs it end to end on the embedded synthetic dataset; set
 # `data.root` in params.yaml to a real Argoverse v1 root to preprocess real data instead.
 # Each stage lists exactly the code, data and params it reads, so changing a model or pretext
-# parameter never re-runs preprocessing.
+# parameter never re-runs preprocessing; tests/test_dvc_deps.py derives both lists from the code
+# (import closure of the stage's `ssl-lanes` subcommand, params read from the Params object) and
+# fails when this file misses or over-declares anything.
 stages:
   synth:
     cmd: ssl-lanes synth
     deps:
-      - pipeline/synth
+      - ssl_lanes/__init__.py
+      - ssl_lanes/cli.py
+      - ssl_lanes/errors.py
+      - ssl_lanes/files.py
+      - ssl_lanes/params.py
+      - pipeline/__init__.py
+      - pipeline/constants.py
+      - pipeline/types.py
+      - pipeline/argoverse/__init__.py
       - pipeline/argoverse/forecasting.py
       - pipeline/argoverse/map_files.py
-      - pipeline/types.py
-      - pipeline/constants.py
+      - pipeline/preprocess/__init__.py
+      - pipeline/preprocess/arrays.py
+      - pipeline/preprocess/config.py
+      - pipeline/preprocess/d2i.py
+      - pipeline/preprocess/lane_graph.py
+      - pipeline/preprocess/record.py
+      - pipeline/preprocess/scene.py
+      - pipeline/synth
     params:
       - synth
     outs:
@@ -22,11 +38,17 @@ stages:
       cmd: ssl-lanes preprocess --split ${item} --metrics results/preprocess
       deps:
         - ${data.root}
+        - ssl_lanes/__init__.py
+        - ssl_lanes/cli.py
+        - ssl_lanes/errors.py
+        - ssl_lanes/files.py
+        - ssl_lanes/params.py
+        - pipeline/__init__.py
+        - pipeline/constants.py
+        - pipeline/types.py
         - pipeline/argoverse
         - pipeline/preprocess
         - pipeline/shards.py
-        - pipeline/types.py
-        - pipeline/constants.py
       params:
         - data.root
         - preprocess.out
@@ -49,9 +71,28 @@ stages:
       - ${preprocess.out}/train
       - ${preprocess.out}/val
       - ${preprocess.out}/test
+      # The dataset root, for ground_truth.csv (agreement metrics; present in synthetic roots
+      # only). DVC has no optional dependencies, and the root is preprocess's input anyway.
+      - ${data.root}
+      - ssl_lanes/__init__.py
+      - ssl_lanes/cli.py
+      - ssl_lanes/errors.py
+      - ssl_lanes/files.py
+      - ssl_lanes/params.py
+      - pipeline/__init__.py
+      - pipeline/constants.py
+      - pipeline/types.py
+      - pipeline/preprocess/__init__.py
+      - pipeline/preprocess/arrays.py
+      - pipeline/preprocess/config.py
+      - pipeline/preprocess/d2i.py
+      - pipeline/preprocess/lane_graph.py
+      - pipeline/preprocess/record.py
+      - pipeline/preprocess/scene.py
       - pipeline/maneuvers.py
       - pipeline/shards.py
     params:
+      - data.root
       - maneuvers
     outs:
       - ${maneuvers.out}
@@ -67,8 +108,34 @@ stages:
       - ${preprocess.out}/train
       - ${preprocess.out}/val
       - ${maneuvers.out}
+      - ssl_lanes/__init__.py
+      - ssl_lanes/cli.py
+      - ssl_lanes/errors.py
+      - ssl_lanes/files.py
+      - ssl_lanes/params.py
+      - pipeline/__init__.py
+      - pipeline/constants.py
+      - pipeline/types.py
+      - pipeline/preprocess/__init__.py
+      - pipeline/preprocess/arrays.py
+      - pipeline/preprocess/config.py
+      - pipeline/preprocess/d2i.py
+      - pipeline/preprocess/lane_graph.py
+      - pipeline/preprocess/record.py
+      - pipeline/preprocess/scene.py
+      - pipeline/maneuvers.py
       - pipeline/shards.py
-      - train
+      # train/ except evaluate.py and figure.py (the evaluate stage's)
+      - train/__init__.py
+      - train/batch.py
+      - train/data.py
+      - train/layers.py
+      - train/losses.py
+      - train/metrics.py
+      - train/model.py
+      - train/predict.py
+      - train/pretext
+      - train/trainer.py
     params:
       - pretext
       - model
@@ -98,6 +165,22 @@ stages:
     deps:
       - ${train.out}/model.pt
       - ${preprocess.out}/val
+      - ssl_lanes/__init__.py
+      - ssl_lanes/cli.py
+      - ssl_lanes/errors.py
+      - ssl_lanes/files.py
+      - ssl_lanes/params.py
+      - pipeline/__init__.py
+      - pipeline/constants.py
+      - pipeline/types.py
+      - pipeline/preprocess/__init__.py
+      - pipeline/preprocess/arrays.py
+      - pipeline/preprocess/config.py
+      - pipeline/preprocess/d2i.py
+      - pipeline/preprocess/lane_graph.py
+      - pipeline/preprocess/record.py
+      - pipeline/preprocess/scene.py
+      - pipeline/maneuvers.py
       - pipeline/shards.py
       - train
     params:
