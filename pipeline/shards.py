@@ -6,7 +6,7 @@ buffer per column and row group — no nested lists, no Python objects. Edge lis
 pairs, "u receives a message from v", indices into the scene's nodes (lane-level pair lists:
 into the scene's lanes), stored planar: a scene's E pairs as u_0..u_{E-1}, v_0..v_{E-1}.
 Dilated edges are stored per scale s as `pre_s` / `suc_s`: walks of exactly 2**s steps
-(SPEC §2.5). Floats use BYTE_STREAM_SPLIT, integers DELTA_BINARY_PACKED, then zstd.
+(docs/format.md#dilated-edges). Floats use BYTE_STREAM_SPLIT, integers DELTA_BINARY_PACKED, zstd.
 
 Column order and writer options are fixed and no timestamps are written, so the same scenes give
 byte-identical files for the same package versions.

@@ -43,7 +43,7 @@ class TurnDirection(IntEnum):
 
 
 class Maneuver(IntEnum):
-    """The paper's six AGENT maneuver classes (SPEC §3.2); labels store these codes, -1 = none."""
+    """The six AGENT maneuver classes (docs/labels.md#maneuvers); labels store codes, -1 = none."""
 
     MAINTAIN_SPEED = 0
     ACCELERATE = 1
@@ -78,7 +78,7 @@ class LaneSegment:
 class ForecastingSequence:
     """One forecasting CSV, columnar.
 
-    Tracks are numbered with the AGENT first, then the other tracks sorted by TRACK_ID (SPEC §1).
+    Tracks are numbered AGENT first, then the others sorted by TRACK_ID (docs/format.md#actors).
     Rows are sorted by (track, step). `step` is the rank of the row's timestamp among the file's
     sorted unique timestamps.
     """

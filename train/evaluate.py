@@ -1,4 +1,4 @@
-"""The `evaluate` stage: Argoverse v1 metrics on val (SPEC §7), forecasts file and figure.
+"""The `evaluate` stage: Argoverse v1 metrics on val (docs/method.md#metrics), forecasts, figure.
 
 Writes into `EvaluateParams.out`, each file atomically:
 
@@ -12,7 +12,7 @@ Writes into `EvaluateParams.out`, each file atomically:
 - `scenes.png`: the first `figure_scenes` scenes (see `figure.plot_scenes`), if > 0.
 
 Metrics are computed in float64 from the scene-frame outputs (distances do not depend on the
-frame). `evaluate` scores the inputs as given: validation noise (SPEC §8) is the data source's
+frame). `evaluate` scores inputs as given; noise (docs/method.md#validation-noise) is the loader's
 job — `run_evaluate` reads the shards through `ShardDataset.for_evaluation`, which applies
 `EvaluateParams`' noise (σ > 0) to the inputs of the model and the baseline, never to the truth.
 """

@@ -1,7 +1,7 @@
 """LaneGCN building blocks (Liang et al. 2020) with fast paths that keep the same parameters.
 
 Module and parameter names mirror LaneGCN's `layers.py` / `lanegcn.py`, so reference checkpoints
-map onto these modules one to one. Every norm is GroupNorm with one group (SPEC §4).
+map onto these modules one to one. Every norm is GroupNorm with one group (docs/method.md#model).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Training losses: the LaneGCN prediction loss with the terminal term (SPEC §5) and focal loss."""
+"""Training losses (docs/method.md#losses): LaneGCN prediction loss + terminal term, focal loss."""
 
 from __future__ import annotations
 

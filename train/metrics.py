@@ -1,4 +1,4 @@
-"""Argoverse v1 forecasting metrics for the AGENT (SPEC §7) and a constant-velocity baseline.
+"""Argoverse v1 AGENT forecasting metrics (docs/method.md#metrics) and a constant-velocity baseline.
 
 numpy only; predictions come sorted by descending score, so "top K" is the first K modes.
 """
@@ -47,7 +47,7 @@ def constant_velocity(feats: np.ndarray, ctrs: np.ndarray, horizon: int = 30,
                       window: int | None = None) -> np.ndarray:
     """One-mode constant-velocity forecast from the observed history.
 
-    feats (B, 20, 3): per-step displacement dx, dy and validity (SPEC §1.5); ctrs (B, 2): position
+    feats (B, 20, 3): dx, dy, validity per step (docs/format.md#actors); ctrs (B, 2): position
     at the last observed step. A displacement counts when its step and the step before are both
     valid (the first valid step's zero displacement is excluded). Velocity = mean of the counted
     displacements among the last `window` steps (None: all steps — the Argoverse paper's baseline

@@ -1,4 +1,4 @@
-"""The SSL-Lanes baseline (SPEC §4): LaneGCN with 2 map fuse blocks and no A2M / M2M.
+"""The SSL-Lanes baseline (docs/method.md#model): LaneGCN with 2 map fuse blocks, no A2M / M2M.
 
 ActorNet → MapNet → M2A (actors ← lane nodes) → A2A (actors ← actors) → PredNet (6 modes, AttDest
 scores). 1,842,601 parameters; module and parameter names follow LaneGCN's `lanegcn.py`. Pretext

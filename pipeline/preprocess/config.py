@@ -1,4 +1,4 @@
-"""Preprocessing parameters (SPEC §1–2): reference defaults, overridden from params.yaml."""
+"""Preprocessing parameters (docs/format.md): reference defaults, overridden from params.yaml."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Distance-to-intersection pseudo-labels (SPEC §3.1): lane-level multi-source BFS hop counts."""
+"""Distance-to-intersection labels (docs/labels.md#distance-to-intersection): lane BFS hops."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Lane graph of one scene (SPEC §2): lanes in range, segment nodes, dilated pre/suc, left/right."""
+"""One scene's lane graph (docs/format.md#lane-graph): lanes, segment nodes, pre/suc, left/right."""
 
 from __future__ import annotations
 
@@ -189,7 +189,7 @@ def _pre_suc(lane_offsets: np.ndarray, lane_idcs: np.ndarray, pre_pairs: np.ndar
 def _left_right(lane_offsets: np.ndarray, pre_pairs: np.ndarray, suc_pairs: np.ndarray,
                 left_pairs: np.ndarray, right_pairs: np.ndarray, ctrs: np.ndarray,
                 feats: np.ndarray, cfg: PreprocessConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Node-level left and right edges (SPEC §2.6), both sides in one pass over candidate pairs.
+    """Node-level left/right edges (docs/format.md#left-and-right-edges), both sides in one pass.
 
     For node i of lane a and side s, the candidate lanes are b = a's s-neighbour and b's
     predecessors and successors (kept lanes only); the candidate nodes are their nodes. The
@@ -260,7 +260,7 @@ def _left_right(lane_offsets: np.ndarray, pre_pairs: np.ndarray, suc_pairs: np.n
 
 def build_lane_graph(city_map: CityMap, orig: np.ndarray, theta: float,
                      cfg: PreprocessConfig) -> LaneGraph:
-    """Lane graph of the scene with frame (orig, θ): SPEC §2.
+    """Lane graph of the scene with frame (orig, θ): docs/format.md#lane-graph.
 
     Lanes are every lane whose scene-frame centerline bbox overlaps `cfg.pred_range`, kept whole,
     in ascending table-row order. Lanes whose centerline has a single point have no nodes (and

@@ -1,4 +1,4 @@
-"""Scene normalisation (SPEC §1): the AGENT-centred frame, actor histories and futures."""
+"""Scene normalisation (docs/format.md#scene-frame): AGENT-centred frame, histories, futures."""
 
 from __future__ import annotations
 

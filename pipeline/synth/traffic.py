@@ -8,12 +8,12 @@ later), so acceleration is continuous and speed, |acceleration| and jerk are bou
 smoothed route. A smooth lateral offset (two slow sinusoids, amplitude up to
 `TrafficProfile.lateral_noise`) and white measurement noise (`position_noise`) are added.
 
-AGENT maneuvers (SPEC §3.2), drawn with `TrafficProfile.maneuver_weights` (default: maintain-speed
+AGENT maneuvers (docs/labels.md) by `TrafficProfile.maneuver_weights` (default: maintain-speed
 20 %, accelerate 20 %, decelerate 25 %, turn-left 12.5 %, turn-right 12.5 %, lane change 10 %):
 - longitudinal: the scene-frame endpoint 3 s after step 19 lies within ±18° of the heading and its
   x in the class band of `LONGITUDINAL_X`. The bands do not overlap, and with the lane changes
   (which drive at maintain or accelerate speeds, half each) every band holds the same share of the
-  longitudinal group, so the SPEC's equal-size clustering of endpoint x recovers the classes and
+  longitudinal group, so the labels' equal-size clustering of endpoint x recovers the classes and
   the lane-change override sits on top. Step-19 speeds overlap pairwise
   (decelerate/maintain about 7-8 m/s, maintain/accelerate about 9.6-10.4 m/s).
 - turn-left / turn-right: the route passes an intersection connector with that turn direction,
@@ -263,7 +263,7 @@ def _project(q: np.ndarray, poly: np.ndarray) -> np.ndarray:
 
 
 def scene_endpoint(xy: np.ndarray) -> np.ndarray:
-    """Scene-frame (SPEC §1) position of the last point of a (TOTAL_STEPS, 2) track."""
+    """Scene-frame (docs/format.md#scene-frame) position of a (TOTAL_STEPS, 2) track's end."""
     v = xy[OBS_STEPS - 2] - xy[OBS_STEPS - 1]
     theta = np.pi - np.arctan2(v[1], v[0])
     c, s = np.cos(theta), np.sin(theta)

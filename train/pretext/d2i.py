@@ -1,4 +1,4 @@
-"""Distance to intersection (SPEC §3.1): per lane node, from its MapNet feature, the lane-level hop
+"""Distance to intersection (docs/labels.md): per lane node, from its MapNet feature, the lane hop
 count to the nearest intersection lane (`batch.node_d2i`, −1 = unreachable)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Maneuver classification (SPEC §3.2, §5): the AGENT's post-A2A feature → one of the six
+"""Maneuver classification (docs/method.md#maneuver-classification): AGENT feature → one of the six
 maneuver classes of the maneuvers stage (`batch.maneuver`, −1 = no label)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Lane masking (SPEC §3.4): zero ⌊m_a·n⌋ random nodes of every lane and reconstruct them."""
+"""Lane masking (docs/method.md#lane-masking): zero ⌊m_a·n⌋ nodes of every lane, rebuild them."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Success / failure classification (SPEC §3.3, §5): candidate lane nodes near the AGENT score
+"""Success/failure classification (docs/labels.md#success-and-failure): candidate lane nodes score
 whether they are its goal, trained with the penalty-reduced focal loss."""
 
 from __future__ import annotations
