@@ -15,7 +15,7 @@ synth:
   val: null
   test: null
 
-# Raw sequences → Parquet shards under data/shards/<split>/ (SPEC §1–3.1; [ref] values).
+# Raw sequences → Parquet shards under data/shards/<split>/ (docs/format.md; reference values).
 preprocess:
   out: data/shards
   shard_size: 2048        # scenes per shard file
@@ -27,11 +27,11 @@ preprocess:
   cross_dist: 6.0         # node-level left/right: max centre distance, m
   cross_angle_deg: 45.0   # ... and max heading difference
 
-# Constrained k-means maneuver labels (SPEC §3.2), fitted on train endpoints only.
+# Constrained k-means maneuver labels (docs/labels.md#maneuvers), fitted on train endpoints only.
 maneuvers:
   out: data/maneuvers
   lateral_angle_deg: 20.0     # |atan2(y, x)| of the 3 s endpoint above this → lateral group
-  stationary_radius: 0.0      # endpoints this close (m) stay longitudinal; 0 = SPEC rule
+  stationary_radius: 0.0      # endpoints this close (m) stay longitudinal; 0 = plain 20° rule
   sample_size: 20000          # largest fit sample per group (min-cost flow is super-linear)
   seed: 0
   size_tolerance: 0.01        # cluster sizes within ±1 % of n / k
@@ -51,7 +51,7 @@ maneuvers:
 # Pretext task trained with the baseline: none | mask | d2i | maneuver | success.
 pretext: none
 
-# SSL-Lanes baseline (SPEC §4): LaneGCN with 2 fuse blocks, 1,842,601 parameters.
+# SSL-Lanes baseline (docs/method.md#model): LaneGCN with 2 fuse blocks, 1,842,601 parameters.
 model:
   n_actor: 128
   n_map: 128
@@ -62,7 +62,7 @@ model:
   m2a_dist: 12.0
   a2a_dist: 100.0
 
-# Prediction loss (SPEC §5); the terminal weight is the same for baseline and pretext runs.
+# Prediction loss (docs/method.md#losses); same terminal weight for baseline and pretext runs.
 loss:
   cls_th: 2.0
   cls_ignore: 0.2
@@ -73,7 +73,7 @@ loss:
   terminal_weight: 1.0  # 0 = the paper's baseline (the reference used it in pretext runs only)
   min_last_step: 1      # actors whose last valid future step is below this are left out
 
-# Lane masking (SPEC §3.4).
+# Lane masking (docs/method.md#lane-masking).
 mask:
   ratio: 0.4          # 0.3 | 0.4 | 0.5 in the paper's ablation
   mode: lane          # lane | random
@@ -82,7 +82,7 @@ mask:
   ctr_units: range    # range (metres / 100) | metres (the literal rule: centre MSE ~10³ m²)
   head: linear        # linear (the paper's Θ_ss) | mlp (LinearRes + linear)
 
-# Distance to intersection (SPEC §3.1).
+# Distance to intersection (docs/labels.md#distance-to-intersection).
 d2i:
   loss: regression    # regression (1/d) | classification (1, 2, 3, 4, >= 5)
   max_hops: 5
@@ -93,7 +93,7 @@ maneuver:
   class_weights: none   # none | inverse_frequency
   head: linear          # linear (the paper's Θ_ss) | mlp (LinearRes + linear)
 
-# Success/failure end-point hypotheses (SPEC §3.3).
+# Success/failure end-point hypotheses (docs/labels.md#success-and-failure).
 success:
   radius: 30.0
   epsilon: 2.0
@@ -103,7 +103,7 @@ success:
   positives: anywhere   # anywhere: every node near the AGENT's end (the reference) | radius
   head: linear          # linear (the paper's Θ_ss) | mlp (LinearRes + linear)
 
-# Training (SPEC §6).
+# Training (docs/method.md#training).
 train:
   out: data/train
   batch_size: 32
@@ -124,7 +124,7 @@ train:
   val_every: 0
   threads: 0
 
-# Evaluation on val (SPEC §7, §8 noise).
+# Evaluation on val (docs/method.md#metrics, noise: docs/method.md#validation-noise).
 evaluate:
   out: results/evaluate
   batch_size: 32

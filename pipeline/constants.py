@@ -1,4 +1,4 @@
-"""Argoverse v1 constants, in one place (SPEC §0)."""
+"""Argoverse v1 constants, in one place (see docs/format.md#argoverse-v1-input-files)."""
 
 from __future__ import annotations
 

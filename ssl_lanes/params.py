@@ -45,7 +45,7 @@ class SynthParams:
 
 @dataclass(frozen=True)
 class PreprocessParams:
-    """`ssl-lanes preprocess`: raw sequences → Parquet shards (SPEC §1–3.1)."""
+    """`ssl-lanes preprocess`: raw sequences → Parquet shards (docs/format.md)."""
 
     out: str = "data/shards"
     shard_size: int = 2048  # scenes per shard file (≈ 100 shards for the full train split)
@@ -66,12 +66,12 @@ class PreprocessParams:
 
 @dataclass(frozen=True)
 class ManeuverParams:
-    """`ssl-lanes maneuvers` (SPEC §3.2); mirrored by `params.yaml: maneuvers`."""
+    """`ssl-lanes maneuvers` (docs/labels.md#maneuvers); mirrored by `params.yaml: maneuvers`."""
 
     out: str = "data/maneuvers"
     lateral_angle_deg: float = 20.0  # |atan2(y, x)| of the endpoint above this → lateral group
     #: Endpoints closer than this (m) to the origin count as longitudinal whatever their angle
-    #: (a parked AGENT's endpoint is measurement noise); 0 = the SPEC rule exactly.
+    #: (a parked AGENT's endpoint is measurement noise); 0 = the plain angle rule.
     stationary_radius: float = 0.0
     sample_size: int = 20000  # largest fit sample per group (seeded random subset beyond)
     seed: int = 0  # sample draw and k-means initialisation
@@ -108,7 +108,7 @@ class ManeuverParams:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """`model`: SSL-Lanes architecture (SPEC §4) [ref values as defaults]."""
+    """`model`: SSL-Lanes architecture (docs/method.md#model) [ref values as defaults]."""
 
     n_actor: int = 128
     n_map: int = 128
@@ -122,7 +122,7 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """`loss`: prediction-loss constants and weights (SPEC §5) [ref values as defaults]."""
+    """`loss`: prediction-loss constants and weights (docs/method.md#losses), ref defaults."""
 
     cls_th: float = 2.0  # max-margin only for actors whose best mode ends within this (m)
     cls_ignore: float = 0.2  # modes within this of the best endpoint error are not pushed down (m)
@@ -138,7 +138,7 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class MaskParams:
-    """`mask`: lane-masking pretext (SPEC §3.4)."""
+    """`mask`: lane-masking pretext (docs/method.md#lane-masking)."""
 
     ratio: float = 0.4  # m_a: fraction of each lane's nodes masked (random mode: of all nodes)
     mode: str = "lane"  # lane | random
@@ -157,7 +157,7 @@ class MaskParams:
 
 @dataclass(frozen=True)
 class D2IParams:
-    """`d2i`: distance-to-intersection pretext (SPEC §3.1)."""
+    """`d2i`: distance-to-intersection pretext (docs/labels.md#distance-to-intersection)."""
 
     loss: str = "regression"  # regression (on 1/d) | classification (bins 1, 2, 3, 4, >= 5)
     max_hops: int = 5
@@ -182,7 +182,7 @@ class ManeuverTaskParams:
 
 @dataclass(frozen=True)
 class SuccessParams:
-    """`success`: success/failure end-point pretext (SPEC §3.3)."""
+    """`success`: success/failure end-point pretext (docs/labels.md#success-and-failure)."""
 
     radius: float = 30.0  # candidate nodes within this of the AGENT at step 19 (m)
     epsilon: float = 2.0  # positive when within this of the AGENT's last valid position (m)
@@ -197,7 +197,7 @@ class SuccessParams:
 
 @dataclass(frozen=True)
 class TrainParams:
-    """`train`: optimisation, data loading and checkpointing (SPEC §6)."""
+    """`train`: optimisation, data loading and checkpointing (docs/method.md#training)."""
 
     out: str = "data/train"  # checkpoints and exported model
     batch_size: int = 32  # per process
@@ -231,11 +231,11 @@ class TrainParams:
 
 @dataclass(frozen=True)
 class EvaluateParams:
-    """`evaluate`: Argoverse metrics on val (SPEC §7), forecasts, figure."""
+    """`evaluate`: Argoverse metrics on val (docs/method.md#metrics), forecasts, figure."""
 
     out: str = "results/evaluate"
     batch_size: int = 32
-    noise_sigma: float = 0.0  # validation-time Gaussian noise (SPEC §8); 0 = off
+    noise_sigma: float = 0.0  # docs/method.md#validation-noise; 0 = off
     noise_target: str = "agents"  # agents | lanes
     noise_prob: float = 0.25  # probability an agent track / lane node is perturbed
     figure_scenes: int = 4

@@ -147,7 +147,7 @@ def _unpack_batch(state: dict[str, object], buffers: dict[torch.dtype, Tensor],
 
 def scene_to_world(points: np.ndarray, orig: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """Scene-frame points (..., 2) → world: R(theta)ᵀ p + orig; orig (..., 2) and theta (...)
-    broadcast against the points' leading dimensions (SPEC §1.6)."""
+    broadcast against the points' leading dimensions (docs/format.md#scene-frame)."""
     p = np.asarray(points, dtype=np.float64)
     c, s = np.cos(theta), np.sin(theta)
     x, y = p[..., 0], p[..., 1]

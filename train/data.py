@@ -30,7 +30,7 @@ On-the-fly options, all deterministic functions of `seed` and the scene's seq_id
   orientations). Every scene-frame vector rotates — feats dx/dy (validity kept), ctrs, future,
   node_ctrs, node_feats — and `theta` becomes theta + angle with `orig` unchanged, so
   `scene_to_world` still maps the rotated frame to the same world points.
-- `noise` (SPEC §8, validation): each actor (target `agents`, the AGENT included) or each lane
+- `noise` (validation, docs/method.md#validation-noise): each actor (target `agents`) or each lane
   node (`lanes`) is picked with probability `prob`. A picked actor's observed positions get i.i.d.
   N(0, σ²) per coordinate at its valid steps; `ctrs` (step 19) moves with them and the
   displacements are recomputed from the noisy positions (the first valid step stays 0, validity
@@ -84,7 +84,7 @@ _FRACTION, _ROTATION, _NOISE = 1, 2, 3
 
 @dataclass(frozen=True)
 class Noise:
-    """Validation-time Gaussian noise (SPEC §8): σ in metres, target agents | lanes, pick prob."""
+    """Validation noise (docs/method.md#validation-noise): σ (m), agents | lanes, pick prob."""
 
     sigma: float
     target: str = "agents"
