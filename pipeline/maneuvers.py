@@ -1,4 +1,4 @@
-"""The `maneuvers` stage: AGENT maneuver pseudo-labels by constrained k-means (SPEC §3.2).
+"""The `maneuvers` stage: AGENT maneuver labels by constrained k-means (docs/labels.md#maneuvers).
 
 Feature: the AGENT's scene-frame endpoint 3.0 s ahead (future step index 29), for scenes whose
 AGENT future is fully valid. |atan2(y, x)| ≤ `lateral_angle_deg` → longitudinal group, else
@@ -334,7 +334,7 @@ def _num_lanes(scene: Mapping[str, np.ndarray]) -> int:
 
 def lane_change_rule(scene: Mapping[str, np.ndarray], end: np.ndarray, end_heading: np.ndarray,
                      params: ManeuverParams) -> bool:
-    """SPEC §3.2 lane change from one scene's lane graph (keys = shard column names: node_ctrs,
+    """Lane change (docs/labels.md#lane-change) of one scene (keys = shard column names: node_ctrs,
     node_feats, lane_idcs, turn, suc_pairs, left_pairs, right_pairs, optionally lane_ids).
 
     Start = origin with heading +x; end = `end` with heading `end_heading`. The "nearest lane" of

@@ -1,4 +1,4 @@
-"""d2i labels (SPEC §3.1) against networkx multi-source BFS."""
+"""d2i labels (docs/labels.md#distance-to-intersection) against networkx multi-source BFS."""
 
 from __future__ import annotations
 

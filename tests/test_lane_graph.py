@@ -1,4 +1,4 @@
-"""Lane graph (SPEC §2): literal tiny map, independent oracles on random maps, invariance."""
+"""Lane graph (docs/format.md#lane-graph): literal tiny map, oracles on random maps, invariance."""
 
 from __future__ import annotations
 

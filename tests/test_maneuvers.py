@@ -1,4 +1,4 @@
-"""Maneuver pseudo-labels (SPEC §3.2): constrained k-means, group rule, lane change, the stage."""
+"""Maneuver labels (docs/labels.md#maneuvers): k-means, group rule, lane change, the stage."""
 
 from __future__ import annotations
 
@@ -162,7 +162,7 @@ def test_twenty_degree_boundary(deg: float, group: int, r: float) -> None:
 
 def test_stationary_radius_keeps_tiny_endpoints_longitudinal() -> None:
     e = np.array([[-0.01, 0.005], [-3.0, 1.0]])
-    assert endpoint_groups(e, 20.0).tolist() == [1, 1]  # the SPEC rule as is
+    assert endpoint_groups(e, 20.0).tolist() == [1, 1]  # the plain angle rule
     assert endpoint_groups(e, 20.0, stationary_radius=0.5).tolist() == [0, 1]
 
 

@@ -65,7 +65,7 @@ def test_tie_picks_earlier_mode() -> None:
 
 
 def _track(speed: np.ndarray, first_valid: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Straight constant-velocity history (SPEC §1.5 layout) and its true continuation."""
+    """Straight constant-velocity history (layout: docs/format.md#actors) and its continuation."""
     steps = np.arange(50)[:, None]
     pos = np.array([3.0, -2.0]) + steps * speed
     feats = np.zeros((20, 3))

@@ -1,4 +1,4 @@
-"""Scene normalisation (SPEC §1): frame, kept actors, history runs, futures, errors."""
+"""Scene normalisation (docs/format.md#scene-frame): frame, actors, histories, futures, errors."""
 
 from __future__ import annotations
 

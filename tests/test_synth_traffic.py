@@ -51,7 +51,7 @@ def agent_track(scene) -> np.ndarray:
 
 
 def to_scene_frame(xy: np.ndarray) -> np.ndarray:
-    """SPEC §1: origin = step 19, heading from v = p18 - p19, theta = pi - atan2(v)."""
+    """docs/format.md#scene-frame: origin = step 19, v = p18 - p19, theta = pi - atan2(v)."""
     orig = xy[OBS_STEPS - 1]
     v = xy[OBS_STEPS - 2] - orig
     theta = np.pi - np.arctan2(v[1], v[0])
@@ -96,7 +96,7 @@ def successor_chain(city_map: CityMap, row: int, depth: int = 6) -> set[int]:
 
 
 def is_lane_change(city_map: CityMap, xy: np.ndarray) -> bool:
-    """SPEC §3.2 lane-change rule on the step-19 and step-49 positions."""
+    """The lane-change rule (docs/labels.md#lane-change) on the step-19 and step-49 positions."""
     start, d0 = nearest_lane(city_map, xy[OBS_STEPS - 1], xy[OBS_STEPS - 1] - xy[OBS_STEPS - 2])
     end, d1 = nearest_lane(city_map, xy[-1], xy[-1] - xy[OBS_STEPS - 1])
     chain = successor_chain(city_map, start)
@@ -363,7 +363,7 @@ def test_runs_on_generated_city() -> None:
 
 
 def test_equal_size_clustering_recovers_the_true_maneuvers(city_map: CityMap) -> None:
-    """SPEC §3.2 labelling (constrained k-means on endpoints) agrees with the generator's truth."""
+    """Maneuver labels (docs/labels.md#maneuvers) agree with the generator's ground truth."""
     kmc = pytest.importorskip("k_means_constrained")
     gen = TrafficGenerator(city_map, traffic_profile("tiny"))
     rng = np.random.default_rng(61)

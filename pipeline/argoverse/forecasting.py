@@ -1,4 +1,4 @@
-"""Argoverse v1 forecasting CSVs (SPEC §0, §1): parsing, writing, and reading whole splits.
+"""Argoverse v1 forecasting CSVs (docs/format.md#argoverse-v1-input-files): parse, write, read.
 
 Parsing is columnar: many files are concatenated (header lines dropped) and parsed by one
 pyarrow call, then every check and the (track, step) ordering run as whole-batch numpy

@@ -1,4 +1,4 @@
-"""Argoverse v1 map files (SPEC §0): the vector-map XML and the lane table JSON/npy pair.
+"""Argoverse v1 map files (docs/format.md#argoverse-v1-input-files): vector-map XML, lane table.
 
 The XML is read with expat callbacks (no element tree is built, ~2x faster than
 `ElementTree.parse` alone), in the layout argoverse-api's `load_lane_segments_from_xml` reads, but
