@@ -113,7 +113,7 @@ def _cmd_evaluate(args: argparse.Namespace, params: Params) -> int:
 
     model = args.model or str(Path(params.train.out) / "model.pt")
     result = run_evaluate(model, Path(params.preprocess.out) / "val", params.evaluate,
-                          device=pick_device(args.device))
+                          device=pick_device(args.device), labels_dir=params.maneuvers.out)
     print(f"evaluate: {json.dumps(result.metrics)}")
     return 0
 

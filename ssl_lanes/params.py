@@ -212,7 +212,16 @@ class TrainParams:
     amp: bool = False  # bfloat16/float16 autocast on CUDA
     num_workers: int = 1  # DataLoader worker processes per training process
     rotation: str = "none"  # none | random | discrete12 (the paper's 12 × 30°)
-    fraction: float = 1.0  # train on this fraction of the train split (seeded subset)
+    #: Train on exactly this fraction of the train split: one fixed subset chosen by seq id,
+    #: the same for every seed (the paper's "25 % of train" is 0.25).
+    fraction: float = 1.0
+    #: New-domain training: every scene of this city plus `other_city_fraction` of the other
+    #: (the paper: 100 % PIT + 20 % MIA); None = both cities in full.
+    city: Literal["MIA", "PIT"] | None = None
+    other_city_fraction: float = 0.2
+    #: straight2x: maintain-speed scenes twice as frequent as each other maneuver class (the
+    #: paper's imbalanced training; needs the maneuver labels).
+    maneuver_balance: Literal["none", "straight2x"] = "none"
     checkpoint_every: int = 100  # steps
     log_every: int = 20  # steps
     val_every: int = 0  # steps between validation passes; 0 = only at the end
@@ -225,6 +234,8 @@ class TrainParams:
             raise ConfigError("train.device must be auto, cpu or cuda")
         if not 0.0 < self.fraction <= 1.0 or self.batch_size < 1:
             raise ConfigError("train.fraction must be in (0, 1] and batch_size >= 1")
+        if not 0.0 <= self.other_city_fraction <= 1.0:
+            raise ConfigError("train.other_city_fraction must be in [0, 1]")
         if self.epochs <= 0 and self.steps < 1:
             raise ConfigError("train: set epochs > 0 or steps >= 1")
 
@@ -240,6 +251,10 @@ class EvaluateParams:
     noise_prob: float = 0.25  # probability an agent track / lane node is perturbed
     figure_scenes: int = 4
     seed: int = 0
+    city: Literal["MIA", "PIT"] | None = None  # score this city's validation scenes only
+    #: difficult: only turning and lane-changing scenes (by maneuver pseudo-label);
+    #: difficult_truth: the same by the synthetic generator's ground truth.
+    subset: Literal["all", "difficult", "difficult_truth"] = "all"
 
     def __post_init__(self) -> None:
         if self.noise_target not in ("agents", "lanes"):

@@ -17,7 +17,9 @@ from ssl_lanes.pipeline.shards import iter_scenes
 from ssl_lanes.pipeline.synth.dataset import generate_dataset
 from ssl_lanes.train.batch import SceneBatch, collate, scene_to_world
 from ssl_lanes.train.data import (
+    DIFFICULT,
     Noise,
+    SceneSelection,
     ShardDataset,
     make_loader,
     perturb_scene,
@@ -38,7 +40,7 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
         preprocess_split(root, split, PreprocessParams(out=str(shards), shard_size=16,
                                                        row_group_size=8), workers=1,
                          progress=False)
-    run_maneuvers(shards, base / "labels", params=ManeuverParams(figure=False, n_init=2),
+    run_maneuvers(shards, base / "labels", root, params=ManeuverParams(figure=False, n_init=2),
                   progress=False)
     return base
 
@@ -125,22 +127,72 @@ def test_ranks_and_workers_partition(data: Path) -> None:
     assert {len(s) for s in slices} == {9, 10}
 
 
-def test_fraction_is_a_stable_seeded_subset(data: Path) -> None:
-    def subset(fraction: float, seed: int = 0, epoch: int = 0, world: int = 1) -> set[int]:
-        out: set[int] = set()
-        for rank in range(world):
-            ds = ShardDataset(data / "shards/train", seed=seed, fraction=fraction, rank=rank,
-                              world_size=world, drop_remainder=False)
-            ds.set_epoch(epoch)
-            out |= set(_ids(ds))
-        assert len(out) == ds.num_scenes(per_rank=False)
-        return out
+def _selected(data: Path, selection: SceneSelection, split: str = "train", seed: int = 0,
+              epoch: int = 0, world: int = 1) -> set[int]:
+    labels = read_labels(data / "labels", split) if selection.needs_labels else None
+    out: set[int] = set()
+    for rank in range(world):
+        ds = ShardDataset(data / "shards" / split, seed=seed, selection=selection, rank=rank,
+                          world_size=world, drop_remainder=False, labels=labels)
+        ds.set_epoch(epoch)
+        out |= set(_ids(ds))
+    assert len(out) == ds.num_scenes(per_rank=False)
+    return out
 
-    half = subset(0.5)
-    assert 12 <= len(half) <= 36
-    assert half == subset(0.5, epoch=1) == subset(0.5, world=3)
-    assert subset(0.25) <= half and half != subset(0.5, seed=1)
-    assert subset(1.0) == set(_direct(data))
+
+def test_fraction_is_an_exact_subset_fixed_by_seq_id(data: Path) -> None:
+    def subset(fraction: float, **kw: int) -> set[int]:
+        return _selected(data, SceneSelection(fraction=fraction), **kw)
+
+    half, quarter = subset(0.5), subset(0.25)
+    assert (len(half), len(quarter)) == (24, 12)  # exactly round(f · 48)
+    assert half == subset(0.5, epoch=1) == subset(0.5, world=3) == subset(0.5, seed=1)
+    assert quarter <= half and subset(1.0) == set(_direct(data))
+    train = ShardDataset.for_training(data / "shards/train", TrainParams(fraction=0.25, seed=9))
+    assert set(_ids(train)) == quarter
+
+
+def _labels(data: Path, split: str, column: str = "maneuver") -> dict[int, int]:
+    t = read_labels(data / "labels", split)
+    return dict(zip(t.column("seq_id").to_pylist(), t.column(column).to_pylist(), strict=True))
+
+
+def test_new_city_keeps_one_city_and_an_exact_fraction_of_the_other(data: Path) -> None:
+    city = {k: str(s["city"]) for k, s in _direct(data).items()}
+    pit = {k for k, c in city.items() if c == "PIT"}
+    assert 0 < len(pit) < len(city)
+    got = _selected(data, SceneSelection(city="PIT", other_city_fraction=0.2))
+    assert pit <= got and len(got - pit) == round(0.2 * (len(city) - len(pit)))
+    train = ShardDataset.for_training(data / "shards/train",
+                                      TrainParams(city="PIT", other_city_fraction=0.2))
+    assert set(_ids(train)) == got
+    val_city = {k: str(s["city"]) for k, s in _direct(data, "val").items()}
+    val = ShardDataset.for_evaluation(data / "shards/val", EvaluateParams(city="MIA"))
+    assert set(_ids(val)) == {k for k, c in val_city.items() if c == "MIA"}
+
+
+@pytest.mark.parametrize("subset", ["difficult", "difficult_truth"])
+def test_difficult_validation_is_turns_and_lane_changes(data: Path, subset: str) -> None:
+    column = "truth" if subset == "difficult_truth" else "maneuver"
+    labels = _labels(data, "val", column)
+    want = {k for k, c in labels.items() if c in {int(m) for m in DIFFICULT}}
+    assert 0 < len(want) < len(labels)
+    val = ShardDataset.for_evaluation(data / "shards/val", EvaluateParams(subset=subset),
+                                      labels=read_labels(data / "labels", "val"))
+    assert set(_ids(val)) == want
+    with pytest.raises(ConfigError, match="labels"):
+        ShardDataset.for_evaluation(data / "shards/val", EvaluateParams(subset=subset))
+
+
+def test_straight2x_makes_maintain_speed_twice_as_frequent(data: Path) -> None:
+    labels = _labels(data, "train")
+    got = _selected(data, SceneSelection(balance="straight2x"))
+    straight = {k for k, c in labels.items() if c == 0}
+    assert straight <= got and len(straight) >= 2
+    for code in range(1, 6):
+        have = {k for k, c in labels.items() if c == code}
+        assert len(got & have) == min(len(have), len(straight) // 2), code
+    assert all(labels[k] >= 0 for k in got)
 
 
 def test_rotation_preserves_geometry_and_world_mapping(data: Path) -> None:

@@ -15,10 +15,11 @@ from ssl_lanes.errors import DataError
 from ssl_lanes.params import EvaluateParams, PreprocessParams
 from ssl_lanes.pipeline.preprocess.scene import to_scene
 from ssl_lanes.pipeline.preprocess.stage import preprocess_split
-from ssl_lanes.train.batch import collate, random_scene
+from ssl_lanes.testing import random_scene
+from ssl_lanes.train.batch import collate
 from ssl_lanes.train.evaluate import evaluate, run_evaluate
 from ssl_lanes.train.figure import history_positions, plot_scenes
-from ssl_lanes.train.metrics import constant_velocity, forecast_metrics
+from ssl_lanes.train.metrics import constant_velocity, forecast_metrics, scenario_metrics
 from ssl_lanes.train.model import SSLLanesNet
 from ssl_lanes.train.predict import export_model, forecast, inference_param_count, load_model
 
@@ -33,6 +34,7 @@ def make_scenes(n: int = 6, seed: int = 0) -> list[dict]:
         s = random_scene(rng, num_lanes=6, num_actors=int(rng.integers(2, 5)), extent=40.0)
         s["future_valid"][0] = np.arange(30) < (17 if i == 3 else 30)
         s.update(seq_id=np.int64(1000 + 7 * i), city=["MIA", "PIT"][i % 2],
+                 maneuver=[3, 0, 3, 5, -1, 0][i],
                  orig=np.array([2500.0, 1200.0]) + rng.uniform(-900.0, 900.0, 2),
                  theta=float(rng.uniform(-np.pi, np.pi)))
         scenes.append(s)
@@ -83,7 +85,21 @@ def test_metrics_json_equals_forecast_metrics(run, reference: dict[str, np.ndarr
     cv = constant_velocity(reference["feats"][full].astype(np.float64),
                            reference["ctrs"][full].astype(np.float64))
     expected |= {f"cv_{k}": v for k, v in forecast_metrics(cv, np.ones((5, 1)), gt).items()}
-    assert set(metrics) == set(expected) | {"param_count", "num_scenes", "num_scenes_excluded"}
+    assert set(metrics) == set(expected) | {"param_count", "num_scenes", "num_scenes_excluded",
+                                            "by_city", "by_maneuver"}
+    per_scene = scenario_metrics(reference["modes"][full].astype(np.float64),
+                                 reference["prob"][full].astype(np.float64), gt, 6)
+    city = np.array(["MIA", "PIT"] * 3)[full]
+    label = np.array([3, 0, 3, 5, -1, 0])[full]  # scene 3 (lane change) is not scored
+    groups = {"by_city": {"MIA": city == "MIA", "PIT": city == "PIT"},
+              "by_maneuver": {"maintain_speed": label == 0, "turn_left": label == 3}}
+    for key, want in groups.items():
+        assert set(metrics[key]) == set(want)
+        for name, sel in want.items():
+            got = metrics[key][name]
+            assert got["num_scenes"] == int(sel.sum())
+            for m in ("minADE", "minFDE", "MR"):
+                assert got[f"{m}_6"] == pytest.approx(per_scene[m][sel].mean(), rel=1e-5), m
     for key, value in expected.items():
         assert metrics[key] == pytest.approx(value, rel=1e-5, abs=1e-6), key
     assert metrics["cv_minFDE_6"] == metrics["cv_minFDE_1"]

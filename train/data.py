@@ -23,8 +23,11 @@ at most one scene and every scene is yielded exactly once over all ranks.
 
 On-the-fly options, all deterministic functions of `seed` and the scene's seq_id:
 
-- `fraction`: keep the scenes whose hash of (seq_id, seed) is below the fraction — the same subset
-  every epoch and for every world size, and nested (a smaller fraction keeps a subset).
+- `selection` (`SceneSelection`, the paper's analysis settings): which scenes of the split are
+  used at all — an exact fraction, one city plus a fraction of the other, only some maneuver
+  classes, or straight-at-same-speed scenes twice as frequent as each other class. A function of
+  the seq ids (and labels) only, never of the seed: one fixed subset for every seed of a table row,
+  every epoch and every world size.
 - `rotation`: rotate each scene about the scene origin by an angle drawn per (seq_id, epoch):
   uniform in [0, 2π) (`random`) or k·30°, k uniform in 0..11 (`discrete12`, the paper's 12
   orientations). Every scene-frame vector rotates — feats dx/dy (validity kept), ctrs, future,
@@ -67,6 +70,7 @@ from ssl_lanes.pipeline.shards import (
     read_row_group,
     shard_paths,
 )
+from ssl_lanes.pipeline.types import Maneuver
 
 from .batch import collate
 
@@ -80,6 +84,85 @@ ROTATIONS = ("none", "random", "discrete12")
 _MASK64 = (1 << 64) - 1
 # hash stream tags: independent draws from the same (seq_id, seed)
 _FRACTION, _ROTATION, _NOISE = 1, 2, 3
+
+
+#: The paper's "difficult" maneuvers: turns and lane changes.
+DIFFICULT = (Maneuver.TURN_LEFT, Maneuver.TURN_RIGHT, Maneuver.LANE_CHANGE)
+BALANCES = ("none", "straight2x")
+
+
+@dataclass(frozen=True)
+class SceneSelection:
+    """Which scenes of a split a run uses, as a deterministic function of seq id and label.
+
+    Applied in this order, each step keeping scenes by the rank of a seed-free hash of the seq id
+    (so a smaller fraction keeps a subset of a larger one):
+    - `fraction`: exactly round(fraction · n) of the n scenes.
+    - `city`: every scene of this city, plus exactly round(other_city_fraction · m) of the m
+      scenes of the other city (other_city_fraction 0: this city only).
+    - `classes`: only scenes whose label is one of these codes (labels: the `label_column` of the
+      maneuvers stage's table — `maneuver`, the pseudo-label, or `truth`, the synthetic truth).
+    - `balance` "straight2x": every maintain_speed scene, and of every other class at most half
+      as many scenes as maintain_speed has; unlabelled scenes are dropped.
+    """
+
+    fraction: float = 1.0
+    city: str | None = None
+    other_city_fraction: float = 1.0
+    classes: tuple[int, ...] | None = None
+    balance: str = "none"
+    label_column: str = "maneuver"
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.fraction <= 1.0 or not 0.0 <= self.other_city_fraction <= 1.0:
+            raise ConfigError("selection: fraction must be in (0, 1], "
+                              "other_city_fraction in [0, 1]")
+        if self.balance not in BALANCES:
+            raise ConfigError(f"selection: balance must be one of {', '.join(BALANCES)}")
+
+    @property
+    def needs_labels(self) -> bool:
+        return self.classes is not None or self.balance != "none"
+
+    @property
+    def needs_city(self) -> bool:
+        return self.city is not None
+
+    def keep(self, seq_ids: np.ndarray, cities: np.ndarray | None = None,
+             labels: np.ndarray | None = None) -> np.ndarray:
+        """(n,) bool: the selected scenes of a split with these seq ids, cities and labels."""
+        keep = _take(seq_ids, np.ones(seq_ids.shape, bool), self.fraction)
+        if self.city is not None:
+            if cities is None:
+                raise ValueError("selecting by city needs the scenes' cities")
+            home = cities == self.city
+            keep &= home | _take(seq_ids, keep & ~home, self.other_city_fraction)
+        if self.needs_labels and labels is None:
+            raise ValueError("selecting by maneuver needs the scenes' labels")
+        if self.classes is not None:
+            keep &= np.isin(labels, np.asarray(self.classes))
+        if self.balance == "straight2x":
+            keep &= labels >= 0
+            straight = keep & (labels == Maneuver.MAINTAIN_SPEED)
+            cap = int(straight.sum()) // 2
+            out = straight.copy()
+            for code in np.unique(labels[keep & ~straight]):
+                group = keep & (labels == code)
+                out |= _take(seq_ids, group, min(1.0, cap / max(int(group.sum()), 1)))
+            keep = out
+        return keep
+
+
+def _take(seq_ids: np.ndarray, among: np.ndarray, fraction: float) -> np.ndarray:
+    """(n,) bool: exactly round(fraction · k) of the k scenes in `among`, those of lowest
+    seed-free hash rank (ties by seq id)."""
+    idx = np.flatnonzero(among)
+    count = int(round(fraction * idx.size))
+    out = np.zeros(among.shape, bool)
+    if count:
+        order = np.lexsort((seq_ids[idx], uniform_hash(seq_ids[idx], _FRACTION)))
+        out[idx[order[:count]]] = True
+    return out
 
 
 @dataclass(frozen=True)
@@ -157,9 +240,11 @@ class _Unit:
     maneuver: np.ndarray | None  # (row group size,) int64 joined labels
 
 
-def _join_labels(seq_ids: np.ndarray, labels: pa.Table, where: Path) -> np.ndarray:
+def _join_labels(seq_ids: np.ndarray, labels: pa.Table, where: Path,
+                 column: str = "maneuver") -> np.ndarray:
+    """The labels table's `column` for each of `seq_ids` (DataError naming missing ids)."""
     ids = labels.column("seq_id").to_numpy()
-    codes = labels.column("maneuver").to_numpy().astype(np.int64)
+    codes = labels.column(column).to_numpy().astype(np.int64)
     order = np.argsort(ids, kind="stable")
     ids, codes = ids[order], codes[order]
     at = np.minimum(np.searchsorted(ids, seq_ids), max(ids.size - 1, 0))
@@ -175,15 +260,16 @@ class ShardDataset(IterableDataset):
     """Scenes of one split folder of shards, streamed by row group (see the module docstring)."""
 
     def __init__(self, folder: str | Path, *, shuffle: bool = True, seed: int = 0,
-                 fraction: float = 1.0, rotation: str = "none", noise: Noise | None = None,
+                 selection: SceneSelection | None = None, rotation: str = "none",
+                 noise: Noise | None = None,
                  labels: pa.Table | None = None, rank: int | None = None,
                  world_size: int | None = None, drop_remainder: bool | None = None,
                  mix_units: int = 2, block_size: int = 256,
                  columns: Sequence[str] = SCENE_COLUMNS) -> None:
         if rotation not in ROTATIONS:
             raise ConfigError(f"rotation must be one of {', '.join(ROTATIONS)}, got {rotation!r}")
-        if not 0.0 < fraction <= 1.0 or mix_units < 1 or block_size < 1:
-            raise ConfigError("fraction must be in (0, 1], mix_units and block_size >= 1")
+        if mix_units < 1 or block_size < 1:
+            raise ConfigError("mix_units and block_size must be >= 1")
         ddp = dist.is_available() and dist.is_initialized()
         if rank is None:
             rank = dist.get_rank() if ddp else 0
@@ -195,7 +281,8 @@ class ShardDataset(IterableDataset):
         self.paths = shard_paths(self.folder)
         if not self.paths:
             raise DataError(self.folder, "no part-*.parquet shards")
-        self.shuffle, self.seed, self.fraction = shuffle, seed, fraction
+        self.shuffle, self.seed = shuffle, seed
+        self.selection = selection or SceneSelection()
         self.rotation, self.noise = rotation, noise
         self.rank, self.world_size = rank, world_size
         self.drop_remainder = shuffle if drop_remainder is None else drop_remainder
@@ -209,8 +296,9 @@ class ShardDataset(IterableDataset):
     @classmethod
     def for_training(cls, folder: str | Path, params: TrainParams,
                      labels: pa.Table | None = None, **kw: Any) -> ShardDataset:
-        """Shuffled, remainder-dropping dataset with `params`' seed, fraction and rotation."""
-        return cls(folder, shuffle=True, seed=params.seed, fraction=params.fraction,
+        """Shuffled, remainder-dropping dataset with `params`' seed, scene selection (fraction,
+        city, maneuver balance) and rotation."""
+        return cls(folder, shuffle=True, seed=params.seed, selection=training_selection(params),
                    rotation=params.rotation, labels=labels, **kw)
 
     @classmethod
@@ -219,26 +307,39 @@ class ShardDataset(IterableDataset):
         """Every scene once, shard order, with `params`' validation noise (if σ > 0)."""
         noise = (Noise(params.noise_sigma, params.noise_target, params.noise_prob)
                  if params.noise_sigma > 0 else None)
-        return cls(folder, shuffle=False, seed=params.seed, noise=noise, labels=labels, **kw)
+        return cls(folder, shuffle=False, seed=params.seed, noise=noise, labels=labels,
+                   selection=evaluation_selection(params), **kw)
 
     def _scan(self, labels: pa.Table | None) -> list[_Unit]:
-        """Row groups and their seq ids (one column read per file); fraction and labels applied."""
-        units = []
-        for p, path in enumerate(self.paths):
+        """Row groups and their seq ids (one or two columns read per file); the selection is
+        applied over the whole split, the labels joined."""
+        sel = self.selection
+        if sel.needs_labels and labels is None:
+            raise ConfigError("this scene selection needs the maneuver labels table")
+        columns = ["seq_id", "city"] if sel.needs_city else ["seq_id"]
+        ids, cities, sizes = [], [], []
+        for path in self.paths:
             try:
                 pf = pq.ParquetFile(path)
             except (OSError, pa.ArrowInvalid) as exc:
                 raise DataError(path, f"not a readable Parquet shard ({exc})") from None
             check_schema(path, pf)
-            ids = pf.read(columns=["seq_id"]).column(0).to_numpy()
-            sizes = [pf.metadata.row_group(g).num_rows for g in range(pf.metadata.num_row_groups)]
-            maneuver = None if labels is None else _join_labels(ids, labels, path)
-            keep = (np.ones(ids.shape, bool) if self.fraction >= 1.0 else
-                    uniform_hash(ids, self.seed, _FRACTION) < self.fraction)
-            start = 0
-            for g, n in enumerate(sizes):
+            table = pf.read(columns=columns)
+            ids.append(table.column("seq_id").to_numpy())
+            if sel.needs_city:
+                cities.append(table.column("city").to_numpy(zero_copy_only=False))
+            sizes.append([pf.metadata.row_group(g).num_rows
+                          for g in range(pf.metadata.num_row_groups)])
+        split_ids = np.concatenate(ids)
+        maneuver = None if labels is None else _join_labels(split_ids, labels, self.folder)
+        keep = sel.keep(split_ids, np.concatenate(cities) if sel.needs_city else None,
+                        _join_labels(split_ids, labels, self.folder, sel.label_column)
+                        if sel.needs_labels else None)
+        units, start = [], 0
+        for p, file_sizes in enumerate(sizes):
+            for g, n in enumerate(file_sizes):
                 sl = slice(start, start + n)
-                units.append(_Unit(p, g, np.flatnonzero(keep[sl]), ids[sl],
+                units.append(_Unit(p, g, np.flatnonzero(keep[sl]), split_ids[sl],
                                    None if maneuver is None else maneuver[sl]))
                 start += n
         return units
@@ -334,6 +435,22 @@ class ShardDataset(IterableDataset):
         if angle is not None:
             scene = rotate_scene(scene, float(angle))
         return scene
+
+
+def training_selection(params: TrainParams) -> SceneSelection:
+    """The train split's scenes: `fraction`, `city` + `other_city_fraction`, `maneuver_balance`."""
+    return SceneSelection(fraction=params.fraction, city=params.city,
+                          other_city_fraction=params.other_city_fraction,
+                          balance=params.maneuver_balance)
+
+
+def evaluation_selection(params: EvaluateParams) -> SceneSelection:
+    """The validation scenes scored: `city` only, and `subset` difficult (turns and lane changes
+    by pseudo-label) or difficult_truth (by the synthetic ground truth)."""
+    classes = None if params.subset == "all" else tuple(int(m) for m in DIFFICULT)
+    return SceneSelection(city=params.city, other_city_fraction=0.0, classes=classes,
+                          label_column="truth" if params.subset == "difficult_truth"
+                          else "maneuver")
 
 
 def make_loader(dataset: ShardDataset, batch_size: int, num_workers: int = 0, *,

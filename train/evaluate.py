@@ -2,10 +2,12 @@
 
 Writes into `EvaluateParams.out`, each file atomically:
 
-- `metrics.json`: flat, sorted keys. `minADE_K`, `minFDE_K`, `MR_K`, `brier_minFDE_K` (K = 1, 6)
+- `metrics.json`: sorted keys. `minADE_K`, `minFDE_K`, `MR_K`, `brier_minFDE_K` (K = 1, 6)
   of the model and, prefixed `cv_`, of the one-mode constant-velocity baseline on the same inputs
   (so its K = 6 values equal K = 1); `param_count` of the inference model; `num_scenes` scored
-  (AGENT future valid at all 30 steps) and `num_scenes_excluded` (the others).
+  (AGENT future valid at all 30 steps) and `num_scenes_excluded` (the others); `by_city` and,
+  with maneuver labels, `by_maneuver` (pseudo-label): {group: {minADE_6, minFDE_6, MR_6,
+  num_scenes}} — `dvc metrics show` lists them as e.g. `by_city.MIA.minFDE_6`.
 - `forecasts.parquet`: one row per scene, every scene, in input order (schema `FORECASTS_SCHEMA`).
   All coordinates are in the **world (city) frame**, p_world = R(θ)ᵀ p_scene + orig; float32 keeps
   them to < 1 mm at Argoverse city coordinates. Fixed writer options: same inputs, same bytes.
@@ -33,8 +35,9 @@ from ssl_lanes.errors import DataError
 from ssl_lanes.files import atomic_write_json
 from ssl_lanes.params import EvaluateParams
 
+from ..pipeline.maneuvers import CLASS_NAMES, read_labels
 from .batch import SceneBatch, collate, scene_to_world
-from .data import ShardDataset, make_loader
+from .data import ShardDataset, evaluation_selection, make_loader
 from .figure import plot_scenes
 from .metrics import constant_velocity, scenario_metrics
 from .model import SSLLanesNet
@@ -58,6 +61,19 @@ FORECASTS_SCHEMA = pa.schema(
     metadata={"ssl_lanes.forecasts_version": FORECASTS_VERSION, "ssl_lanes.frame": "world"},
 )
 KS = (1, 6)
+#: Per-scene metrics broken down by city and by maneuver class in metrics.json.
+BREAKDOWN_METRICS = ("minADE_6", "minFDE_6", "MR_6")
+
+
+def breakdown(per_scene: dict[str, np.ndarray], group: np.ndarray, names: list[str],
+              where: np.ndarray | None = None) -> dict[str, dict[str, float | int]]:
+    """{name: {metric: mean over the scenes of that group, num_scenes}} for each group name."""
+    out: dict[str, dict[str, float | int]] = {}
+    for name in names:
+        sel = (group == name) if where is None else (group == name) & where
+        out[name] = {k: float(v[sel].mean()) for k, v in per_scene.items()}
+        out[name]["num_scenes"] = int(sel.sum())
+    return out
 
 
 @dataclass(frozen=True)
@@ -139,6 +155,8 @@ def evaluate(model: SSLLanesNet, data: Iterable[SceneBatch | dict], params: Eval
     out.mkdir(parents=True, exist_ok=True)
     metrics_path, forecasts_path = out / "metrics.json", out / "forecasts.parquet"
     values: dict[str, list[np.ndarray]] = {}
+    cities: list[str] = []
+    maneuvers: list[np.ndarray] = []
     excluded = 0
     fig_scenes: list[dict] = []
     fig_fc: list[Forecasts] = []
@@ -158,6 +176,10 @@ def evaluate(model: SSLLanesNet, data: Iterable[SceneBatch | dict], params: Eval
 
             full = gt_valid.all(1)
             excluded += int((~full).sum())
+            if batch.city is not None:
+                cities += [c for c, f in zip(batch.city, full.tolist(), strict=True) if f]
+            if batch.maneuver is not None:
+                maneuvers.append(batch.maneuver.numpy()[full])
             feats = batch.actor_feats[agent].transpose(1, 2).double().numpy()
             cv = constant_velocity(feats, batch.actor_ctrs[agent].double().numpy())
             for prefix, pred, prob in (("", fc.modes, fc.probabilities),
@@ -186,6 +208,14 @@ def evaluate(model: SSLLanesNet, data: Iterable[SceneBatch | dict], params: Eval
                                        for k, v in values.items()}
     metrics.update(param_count=inference_param_count(model), num_scenes=num_scenes,
                    num_scenes_excluded=excluded)
+    per_scene = {k: np.concatenate(values[k]) for k in BREAKDOWN_METRICS}
+    if len(cities) == num_scenes:
+        metrics["by_city"] = breakdown(per_scene, np.array(cities), sorted(set(cities)))
+    if maneuvers:
+        codes = np.concatenate(maneuvers)
+        metrics["by_maneuver"] = breakdown(per_scene, np.array(CLASS_NAMES)[codes.clip(0)],
+                                           [CLASS_NAMES[c] for c in sorted(set(codes.tolist()))
+                                            if c >= 0], codes >= 0)
     atomic_write_json(metrics_path, metrics)
 
     figure_path = None
@@ -196,12 +226,22 @@ def evaluate(model: SSLLanesNet, data: Iterable[SceneBatch | dict], params: Eval
 
 
 def run_evaluate(model_path: str | Path, val_shard_dir: str | Path, params: EvaluateParams,
-                 device: str | torch.device = "cpu", num_workers: int = 0) -> EvalResult:
-    """`evaluate` of the exported model at `model_path` on every scene of the shards in
-    `val_shard_dir`, in shard order, with `params`' validation noise. Unusable shards (e.g. the
-    test split, without futures) raise `DataError`."""
+                 device: str | torch.device = "cpu", num_workers: int = 0,
+                 labels_dir: str | Path | None = None) -> EvalResult:
+    """`evaluate` of the exported model at `model_path` on the shards in `val_shard_dir`, in
+    shard order, with `params`' validation noise and scene subset (`city`, `subset`). With the
+    maneuvers stage's `labels_dir`, metrics.json also breaks minFDE₆ / MR₆ down by pseudo-label.
+    Unusable shards (e.g. the test split, without futures) raise `DataError`."""
     model = load_model(model_path, device)
-    dataset = ShardDataset.for_evaluation(val_shard_dir, params, block_size=params.batch_size)
+    labels = None
+    if labels_dir is not None and (Path(labels_dir) / "val.parquet").exists():
+        labels = read_labels(labels_dir, "val")
+    elif evaluation_selection(params).needs_labels:
+        raise DataError(Path(labels_dir or "data/maneuvers") / "val.parquet",
+                        f"evaluate.subset {params.subset} needs the maneuver labels: run "
+                        "`ssl-lanes maneuvers`")
+    dataset = ShardDataset.for_evaluation(val_shard_dir, params, labels=labels,
+                                          block_size=params.batch_size)
     try:
         return evaluate(model, make_loader(dataset, params.batch_size, num_workers), params,
                         device)
