@@ -165,6 +165,7 @@ stages:
     deps:
       - ${train.out}/model.pt
       - ${preprocess.out}/val
+      - ${maneuvers.out}  # val labels: by_maneuver metrics, evaluate.subset
       - ssl_lanes/__init__.py
       - ssl_lanes/cli.py
       - ssl_lanes/errors.py
@@ -185,6 +186,7 @@ stages:
       - train
     params:
       - evaluate
+      - maneuvers.out
     outs:
       - ${evaluate.out}/forecasts.parquet
     metrics:
