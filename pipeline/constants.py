@@ -7,6 +7,9 @@ from typing import Final
 CSV_COLUMNS: Final = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
 
 SAMPLING_HZ: Final = 10
+#: Largest |X| or |Y| (metres) a city-frame coordinate may have; the released cities span a few
+#: km, and anything beyond is a corrupt value (and would overflow float32 past 3.4e38).
+MAX_ABS_COORD: Final = 1e6
 OBS_STEPS: Final = 20          # 2 s observed
 PRED_STEPS: Final = 30         # 3 s future
 TOTAL_STEPS: Final = OBS_STEPS + PRED_STEPS

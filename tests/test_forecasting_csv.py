@@ -66,12 +66,12 @@ def test_parse_hand_written_csv() -> None:
 
 def test_negative_and_signed_zero_timestamps() -> None:
     """Steps rank timestamps numerically: negatives first, and -0.0 is the same time as 0.0."""
-    rows = [f"{t},{A},AGENT,{i}.0,0.0,PIT" for i, t in enumerate(["0.5", "-0.0", "-2.5", "-10"])]
+    rows = [f"{t},{A},AGENT,{i}.0,0.0,PIT" for i, t in enumerate(["0.1", "-0.0", "-0.2", "-.1"])]
     rows.append(f"0.0,{B},AV,9.0,9.0,PIT")
     seq = fc.parse_forecasting_csv(csv(rows), "1.csv", expected_steps=4)
-    np.testing.assert_array_equal(seq.timestamps, [-10.0, -2.5, 0.0, 0.5])
+    np.testing.assert_array_equal(seq.timestamps, [-0.2, -0.1, 0.0, 0.1])
     assert seq.row_step.tolist() == [0, 1, 2, 3, 2]
-    np.testing.assert_array_equal(seq.xy[:4, 0], [3.0, 2.0, 1.0, 0.0])
+    np.testing.assert_array_equal(seq.xy[:4, 0], [2.0, 3.0, 1.0, 0.0])
 
 
 def test_write_then_parse_is_exact_and_rewrite_byte_identical(tmp_path: Path,
@@ -144,6 +144,11 @@ BAD_CASES = [
     (csv(GOOD + [f"10.0,{A},OTHERS,1.0,1.0,MIA"]), f"TRACK_ID '{A}' has more than one"),
     (csv(_replace(GOOD, 0, 1, "")), "line 2: empty TRACK_ID"),
     (csv(GOOD).replace(b"\n", b"\r"), "bare CR"),
+    (b"\xef\xbb\xbf" + csv(GOOD).replace(b"\n", b"\r"), "bare CR"),
+    (csv(_replace(GOOD, 1, 3, "1e300")), "line 3: X 1e+300 is outside the plausible city extent"),
+    (csv(_replace(GOOD, 3, 4, "-2e6")), "line 5: Y -2000000.0 is outside the plausible"),
+    (csv([("10.5" + r[4:]) if r.startswith("10.2,") else r for r in GOOD]),
+     "TIMESTAMP gap of 0.4 s between steps 1 and 2 (10.1 to 10.5); expected 0.1 s +/- 0.02 s"),
 ]
 
 
@@ -183,6 +188,7 @@ def test_batch_equals_single_parses(monkeypatch, one_call: bool) -> None:
               if one_call != any(n in needle for n in ARROW_ERRORS)]
     files.append(("d/7.csv", csv(rows_for(4))))  # wrong step count, between bad ones
     files.append(("d/8.csv", csv(rows_for(3)).replace(b"\n", b"\r\n")))
+    files.append(("d/10.csv", b"\xef\xbb\xbf" + csv(rows_for(3))))  # a UTF-8 BOM: accepted
     if not one_call:  # a quoted newline: more lines than rows
         files.append(("d/9.csv", csv(GOOD[:1] + ['10.0,"x\ny",OTHERS,1,1,MIA'] + GOOD[1:])))
     order = np.random.default_rng(3).permutation(len(files))
@@ -200,7 +206,7 @@ def test_batch_equals_single_parses(monkeypatch, one_call: bool) -> None:
         else:
             assert isinstance(got, ForecastingSequence), got
             same_sequence(got, want, exact_source=True)
-    assert sum(isinstance(r, ForecastingSequence) for r in batch) == 7 + (not one_call)
+    assert sum(isinstance(r, ForecastingSequence) for r in batch) == 8 + (not one_call)
     assert fc.parse_forecasting_batch([], 3) == []
 
 

@@ -43,11 +43,13 @@ class ArgoverseDataset:
         return [Split(s) for s in SPLITS if self.split_source(s) is not None]
 
     def sequences(self, split: Split | str) -> list[SequenceRef]:
-        """The split's sequences, sorted numerically by id."""
+        """The split's sequences, sorted numerically by id (raises `DataError` on a file stem that
+        is not an integer or a sequence id two files share, e.g. `1.csv` and `001.csv`)."""
         return forecasting.list_sequences(self.root, split)
 
     def iter_sequences(self, split: Split | str) -> Iterator[ForecastingSequence]:
-        """Every parsed sequence of the split (folder: id order; tarball: archive order)."""
+        """Every parsed sequence of the split (folder: id order; tarball: archive order; raises
+        `DataError` at the first bad file or duplicate id)."""
         return forecasting.iter_split(self.root, split)
 
     def iter_batches(self, split: Split | str, batch_size: int = DEFAULT_BATCH
@@ -56,5 +58,5 @@ class ArgoverseDataset:
         return forecasting.iter_split_batches(self.root, split, batch_size)
 
     def city_map(self, city: City | str) -> CityMap:
-        """The city's map (cached per process; treat as read-only)."""
+        """The city's map (cached per process; treat as read-only; raises `MapError`)."""
         return load_city_map(self.map_dir, City(city))

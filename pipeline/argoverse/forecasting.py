@@ -5,6 +5,11 @@ pyarrow call, then every check and the (track, step) ordering run as whole-batch
 operations keyed by file index. A file that breaks the batch parse is re-parsed alone so the
 error names it. A split is read from `<root>/<split dir>/*.csv` or streamed from the official
 tarball without extracting it.
+
+Beyond the layout, a file is rejected (one `DataError` naming it, and the line where there is
+one) when a number is missing or not finite, an X/Y lies outside |X|, |Y| <= `MAX_ABS_COORD`,
+its distinct timestamps are not `PERIOD` +/- `PERIOD_TOLERANCE` apart, or another file of the
+split has the same sequence id (`1.csv` and `001.csv`). A UTF-8 BOM before the header is skipped.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from __future__ import annotations
 import gzip
 import tarfile
 import zlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from itertools import islice
 from pathlib import Path
@@ -24,12 +29,20 @@ import pyarrow.csv as pacsv
 
 from ssl_lanes.errors import DataError
 
-from ..constants import CSV_COLUMNS, SPLIT_DIRS, SPLIT_STEPS, SPLIT_TARBALLS
+from ..constants import (
+    CSV_COLUMNS,
+    MAX_ABS_COORD,
+    SAMPLING_HZ,
+    SPLIT_DIRS,
+    SPLIT_STEPS,
+    SPLIT_TARBALLS,
+)
 from ..types import City, ForecastingSequence, ObjectType, Split
 from .map_files import atomic_write
 
 HEADER = ",".join(CSV_COLUMNS)
 _HEADER_BYTES = HEADER.encode()
+_BOM = b"\xef\xbb\xbf"  # UTF-8 byte order mark, written before the header by some Windows tools
 _TYPE_CODES = {t.name: int(t) for t in ObjectType}
 _CITY_CODES = {c.value: i for i, c in enumerate(City)}
 _CITIES = list(City)
@@ -40,6 +53,13 @@ _CONVERT = pacsv.ConvertOptions(
                   "X": pa.float64(), "Y": pa.float64(), "CITY_NAME": pa.string()},
 )
 _MAX_STEPS = np.iinfo(np.int16).max
+#: Sampling period of a forecasting CSV and the tolerance on each gap between consecutive distinct
+#: timestamps. Released timestamps are LiDAR sweep times in float seconds (e.g. 315969904.5...),
+#: 0.1 s apart up to a few milliseconds of jitter; +/- 0.02 s (20 %) accepts any such jitter with
+#: a wide margin while rejecting a dropped sweep (0.2 s), a stall (1.1 s), 1 Hz or 20 Hz data.
+#: The synthetic generator writes exact 0.1 s steps rounded to 1 us, well inside.
+PERIOD = 1.0 / SAMPLING_HZ
+PERIOD_TOLERANCE = 0.02
 DEFAULT_BATCH = 64
 
 
@@ -55,6 +75,12 @@ def _stem_id(source: str) -> int | None:
     name = source.replace("\\", "/").rsplit("/", 1)[-1]
     stem = name[:-4] if name.endswith(".csv") else name
     return int(stem) if stem.isascii() and stem.isdigit() else None
+
+
+def _short(text: object, limit: int = 300) -> str:
+    """`str(text)` cut to `limit` characters (pyarrow quotes whole rows in its messages)."""
+    text = str(text)
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def _split_name(split: Split | str) -> str:
@@ -79,6 +105,8 @@ def _header_problem(first_line: bytes) -> str:
 
 def _split_body(data: bytes) -> tuple[bytes, int] | str:
     """(data rows ending in one newline, number of rows), or the problem with the file."""
+    if data.startswith(_BOM):
+        data = data[len(_BOM):]
     if not data.strip():
         return "empty file"
     head, _, body = data.partition(b"\n")
@@ -130,8 +158,9 @@ class _Batch:
         self.offsets = offsets
         file = np.repeat(np.arange(n, dtype=np.int64), counts)
         ts = table.column("TIMESTAMP").to_numpy()
-        xy = np.stack([table.column("X").to_numpy(), table.column("Y").to_numpy()], axis=1)
-        ts = self._check_finite(file, ts, xy)
+        x, y = table.column("X").to_numpy(), table.column("Y").to_numpy()
+        ts = self._check_numbers(file, ts, x, y)
+        xy = np.stack([x, y], axis=1)
         types, type_names = _dict_column(table, "OBJECT_TYPE")
         row_type = np.array([_TYPE_CODES.get(t, -1) for t in type_names], dtype=np.int64)[types]
         self._check_codes(file, row_type, type_names, types, "OBJECT_TYPE",
@@ -155,15 +184,29 @@ class _Batch:
     def _line(self, row: int, f: int) -> int:
         return int(row - self.offsets[f]) + 2  # 1-based, after the header
 
-    def _check_finite(self, file: np.ndarray, ts: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        """Flag rows with a null/NaN/inf number; return `ts` with those set to 0 for sorting."""
-        bad = ~(np.isfinite(ts) & np.isfinite(xy).all(axis=1))
-        for r in _first_per_file(np.flatnonzero(bad), file):
-            vals = {"TIMESTAMP": ts[r], "X": xy[r, 0], "Y": xy[r, 1]}
+    def _check_numbers(self, file: np.ndarray, ts: np.ndarray, x: np.ndarray, y: np.ndarray
+                       ) -> np.ndarray:
+        """Flag rows with a null/NaN/inf number or an X/Y beyond `MAX_ABS_COORD`; return `ts`
+        with non-finite values set to 0 for sorting.
+
+        Coordinates become float32 downstream; |X|, |Y| <= 1e6 m keeps every accepted value
+        finite (and accurate to ~0.06 m) after that conversion.
+        """
+        ts_ok = np.isfinite(ts)
+        ok = ts_ok & (np.abs(x) <= MAX_ABS_COORD) & (np.abs(y) <= MAX_ABS_COORD)  # False on NaN
+        if ok.all():
+            return ts
+        for r in _first_per_file(np.flatnonzero(~ok), file):
+            vals = {"TIMESTAMP": ts[r], "X": x[r], "Y": y[r]}
+            where = f"line {self._line(r, file[r])}"
             cols = [k for k, v in vals.items() if not np.isfinite(v)]
-            self._flag(file[r], f"line {self._line(r, file[r])}: {', '.join(cols)} "
-                                "missing or not finite (NaN/inf)")
-        return np.where(np.isfinite(ts), ts, 0.0) if bad.any() else ts
+            if cols:
+                self._flag(file[r], f"{where}: {', '.join(cols)} missing or not finite (NaN/inf)")
+            else:
+                col = "X" if abs(vals["X"]) > MAX_ABS_COORD else "Y"
+                self._flag(file[r], f"{where}: {col} {float(vals[col])!r} is outside the plausible "
+                                    f"city extent (|X|, |Y| <= {MAX_ABS_COORD:.0f} m)")
+        return ts if ts_ok.all() else np.where(ts_ok, ts, 0.0)
 
     def _check_codes(self, file: np.ndarray, codes: np.ndarray, names: list[str],
                      raw: np.ndarray, column: str, allowed: str) -> None:
@@ -195,6 +238,25 @@ class _Batch:
         self.step = step
         for f in np.flatnonzero(self.num_steps > _MAX_STEPS):
             self._flag(f, f"{self.num_steps[f]} timestamps, more than {_MAX_STEPS}")
+        self._check_period()
+
+    def _check_period(self) -> None:
+        """Flag files whose consecutive distinct timestamps are not `PERIOD` +/- tolerance apart."""
+        u, starts = self.unique_ts, self.ts_start
+        with np.errstate(over="ignore"):  # -1e308 to 1e308 is an inf gap, flagged below
+            gap = u[1:] - u[:-1]
+        bad = (gap < PERIOD - PERIOD_TOLERANCE) | (gap > PERIOD + PERIOD_TOLERANCE)
+        bad[starts[1:] - 1] = False  # pairs across two files
+        if not bad.any():
+            return
+        pairs = np.flatnonzero(bad)
+        files = np.searchsorted(starts, pairs, side="right") - 1
+        first = np.r_[True, files[1:] != files[:-1]]
+        for j, f in zip(pairs[first].tolist(), files[first].tolist(), strict=True):
+            step = j - int(starts[f])
+            self._flag(f, f"TIMESTAMP gap of {gap[j]:.4g} s between steps {step} and {step + 1} "
+                          f"({float(u[j])!r} to {float(u[j + 1])!r}); expected {PERIOD:g} s "
+                          f"+/- {PERIOD_TOLERANCE:g} s ({SAMPLING_HZ} Hz)")
 
     def _tracks(self, file: np.ndarray, row_type: np.ndarray, codes: np.ndarray,
                 names: list[str], ts: np.ndarray, xy: np.ndarray) -> None:
@@ -313,7 +375,7 @@ def _parse_bodies(bodies: list[bytes], counts: list[int], sources: list[str], id
         table = _read_table(b"".join(bodies))
     except (pa.ArrowInvalid, pa.ArrowTypeError) as e:
         if single:
-            return [DataError(sources[0], f"cannot parse CSV: {e}")]
+            return [DataError(sources[0], f"cannot parse CSV: {_short(e)}")]
     if single:
         counts = [table.num_rows]  # bare-CR line ends make more rows than newlines
     elif table is None or table.num_rows != sum(counts):
@@ -431,57 +493,102 @@ def _folder_files(folder: Path) -> list[tuple[int | None, Path]]:
     return sorted(ids, key=lambda t: (t[0] is None, t[0] or 0, t[1].name))
 
 
+def _with_duplicates(entries: Iterable[tuple[str, bytes]]
+                     ) -> Iterator[tuple[str, bytes, DataError | None]]:
+    """Each (source, bytes) with the error of a sequence id already seen (`1.csv`, `001.csv`).
+
+    The one duplicate-id rule of every reader (listing, `iter_raw`, validate): the first file in
+    split order (folder: id then name; tarball: archive order) keeps the id, a later one is
+    the problem and names the first.
+    """
+    seen: dict[int, str] = {}
+    for source, data in entries:
+        seq_id = _stem_id(source)
+        first = None if seq_id is None else seen.get(seq_id)
+        if first is None:
+            if seq_id is not None:
+                seen[seq_id] = source
+            yield source, data, None
+        else:
+            yield source, data, DataError(source, f"duplicate sequence id {seq_id} (also {first})")
+
+
 def scan_split(root: str | Path, split: Split | str
                ) -> tuple[list[SequenceRef], list[DataError]]:
-    """The split's sequences sorted by id, and the CSVs whose stem is not an integer id.
+    """The split's sequences sorted by id, and the problems with file names: a stem that is not
+    an integer id, or an id another file of the split already has.
 
     For a tarball this reads every member header (one decompression pass, no CSV parsing).
     """
     source = _require_source(root, split)
     if source.is_dir():
-        entries = [(i, str(p)) for i, p in _folder_files(source)]
+        names: Iterable[tuple[str, bytes]] = ((str(p), b"") for _, p in _folder_files(source))
     else:
-        entries = [(_stem_id(s), s) for s, _ in _tar_members(source, _split_name(split), False)]
-    refs = sorted((SequenceRef(i, s) for i, s in entries if i is not None),
-                  key=lambda r: (r.seq_id, r.source))
-    bad = [DataError(s, "file stem is not an integer id") for i, s in entries if i is None]
+        names = _tar_members(source, _split_name(split), False)
+    refs: list[SequenceRef] = []
+    bad: list[DataError] = []
+    for s, _, dup in _with_duplicates(names):
+        seq_id = _stem_id(s)
+        if seq_id is None:
+            bad.append(DataError(s, "file stem is not an integer id"))
+        elif dup is not None:
+            bad.append(dup)
+        else:
+            refs.append(SequenceRef(seq_id, s))
+    refs.sort(key=lambda r: (r.seq_id, r.source))
     return refs, bad
 
 
 def list_sequences(root: str | Path, split: Split | str) -> list[SequenceRef]:
-    """The split's sequences, sorted numerically by id (raises `DataError` on a bad file name)."""
+    """The split's sequences, sorted numerically by id (raises `DataError` on a bad file name
+    or a duplicate id)."""
     refs, bad = scan_split(root, split)
     if bad:
         raise bad[0]
     return refs
 
 
+def _iter_files(root: str | Path, split: Split | str
+                ) -> Iterator[tuple[str, bytes, DataError | None]]:
+    """(source, bytes, duplicate-id error or None) of each CSV of the split, in `iter_raw` order."""
+    source = _require_source(root, split)
+    if source.is_dir():
+        def read(path: Path) -> bytes:
+            try:
+                return path.read_bytes()
+            except OSError as e:
+                raise DataError(path, f"cannot read: {e.strerror or e}") from e
+
+        files: Iterable[tuple[str, bytes]] = (
+            (str(path), read(path)) for _, path in _folder_files(source))
+    else:
+        files = _tar_members(source, _split_name(split), True)
+    yield from _with_duplicates(files)
+
+
 def iter_raw(root: str | Path, split: Split | str) -> Iterator[tuple[str, bytes]]:
-    """(source, bytes) of every CSV of the split.
+    """(source, bytes) of every CSV of the split; raises `DataError` at a duplicate sequence id.
 
     A folder yields in numeric id order. A tarball yields in archive order: a gzip stream
     cannot seek, so numeric order would need the whole split in memory or one decompression
     pass per member; each sequence carries its `seq_id`, and `list_sequences` is sorted.
     """
-    source = _require_source(root, split)
-    if source.is_dir():
-        for _, path in _folder_files(source):
-            try:
-                data = path.read_bytes()
-            except OSError as e:
-                raise DataError(path, f"cannot read: {e.strerror or e}") from e
-            yield str(path), data
-    else:
-        yield from _tar_members(source, _split_name(split), True)
+    for source, data, dup in _iter_files(root, split):
+        if dup is not None:
+            raise dup
+        yield source, data
 
 
 def iter_split_results(root: str | Path, split: Split | str, batch_size: int = DEFAULT_BATCH
                        ) -> Iterator[list[ForecastingSequence | DataError]]:
-    """Batches of per-file results (sequence or `DataError`), in `iter_raw` order."""
+    """Batches of per-file results (sequence or `DataError`), in `iter_raw` order; a file whose
+    sequence id an earlier file has is a `DataError` result (not parsed)."""
     expected = SPLIT_STEPS[_split_name(split)]
-    raw = iter_raw(root, split)
-    while batch := list(islice(raw, batch_size)):
-        yield parse_forecasting_batch(batch, expected)
+    files = _iter_files(root, split)
+    while batch := list(islice(files, batch_size)):
+        parsed = iter(parse_forecasting_batch([(s, d) for s, d, dup in batch if dup is None],
+                                              expected))
+        yield [dup if dup is not None else next(parsed) for _, _, dup in batch]
 
 
 def iter_split_batches(root: str | Path, split: Split | str, batch_size: int = DEFAULT_BATCH
