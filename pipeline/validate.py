@@ -5,7 +5,8 @@ table pair that disagrees with its XML; a truncated tarball; a duplicate sequenc
 map for a city that sequences use; no split at all. Warnings do not fail the check: lane
 references to lanes absent from the map (the released maps are pruned, so they have some and
 the readers drop them), a bbox row that does not contain its lane's centerline, a map without
-its table pair (rows are then built from the XML), a missing map no sequence uses.
+its table pair (rows are then built from the XML), a missing map no sequence uses, a lane listed
+as its own successor or predecessor (kept as the file says: a self-loop edge of the lane graph).
 """
 
 from __future__ import annotations
@@ -77,7 +78,6 @@ def _check_split(root: Path, split: str, report: ValidationReport) -> None:
     if source is None:
         return
     total = sum(map(len, fc.scan_split(root, split))) if source.is_dir() else None
-    seen: dict[int, str] = {}
     cities: Counter[str] = Counter()
     valid = 0
     try:
@@ -85,13 +85,9 @@ def _check_split(root: Path, split: str, report: ValidationReport) -> None:
                   file=sys.stderr) as bar:
             for results in fc.iter_split_results(root, split):
                 for r in results:
-                    if isinstance(r, DataError):
+                    if isinstance(r, DataError):  # duplicate ids too: the readers' own rule
                         report.problem(r)
-                    elif r.seq_id in seen:
-                        report.problems.append(
-                            (r.source, f"duplicate sequence id {r.seq_id} (also {seen[r.seq_id]})"))
                     else:
-                        seen[r.seq_id] = r.source
                         cities[City(r.city).value] += 1
                         valid += 1
                 bar.update(len(results))
@@ -101,7 +97,25 @@ def _check_split(root: Path, split: str, report: ValidationReport) -> None:
     report.cities[split] = dict(cities)
 
 
+def _self_references(city_map: CityMap, max_listed: int = 5) -> str | None:
+    """One line listing the lanes that are their own successor or predecessor, or None."""
+    loops = []
+    for s in city_map.segments:
+        kinds = [k for k, refs in (("successor", s.successors), ("predecessor", s.predecessors))
+                 if s.id in refs]
+        if kinds:
+            loops.append(f"lane {s.id} ({' and '.join(kinds)})")
+    if not loops:
+        return None
+    more = f", ... and {len(loops) - max_listed} more" if len(loops) > max_listed else ""
+    return (f"{len(loops)} lane(s) list themselves as their own successor or predecessor: "
+            + ", ".join(loops[:max_listed]) + more)
+
+
 def _map_warnings(city_map: CityMap, xml: Path, report: ValidationReport) -> None:
+    loops = _self_references(city_map)
+    if loops:
+        report.warnings.append((str(xml), loops))
     known = city_map.row_of
     dangling = sum(
         sum(i not in known for i in (*s.predecessors, *s.successors))

@@ -111,6 +111,10 @@ def doc(body: str) -> str:
     (doc(NODES + way(extra='<tag k="speed" v="3" />')), "unknown tag k='speed'"),
     (doc(NODES + way(extra='<tag k="successor" v="x" />')), "successor 'x' is not an integer"),
     (doc(NODES + way().replace('lane_id="5"', 'lane_id="a"')), "integer lane_id"),
+    (doc(NODES + way().replace('lane_id="5"', f'lane_id="{2**63}"')), "integer lane_id (int64)"),
+    (doc(NODES + way(extra=f'<tag k="successor" v="{-2**63 - 1}" />')),
+     "is not an integer lane id (int64)"),
+    (doc('<node id="1" x="2e6" y="0" />'), "node 1 at (2000000.0, 0.0) is outside the plausible"),
 ])
 def test_bad_xml_raises_data_error(tmp_path: Path, text: str, needle: str) -> None:
     path = tmp_path / "pruned_argoverse_PIT_10314_vector_map.xml"
@@ -150,6 +154,8 @@ def test_table_round_trip(tmp_path: Path) -> None:
     ('{"0": true}', "is not an integer"),
     ('{"0": 4, "1": 4}', "lane id 4 appears in more than one row"),
     ('{"0": 4', "invalid JSON"),
+    ('{"0": ' + str(2**63) + '}', "is not an integer (int64)"),
+    ("[" * 100_000 + "]" * 100_000, "invalid JSON: nested too deeply"),
 ])
 def test_bad_table_index(tmp_path: Path, text: str, needle: str) -> None:
     path = tmp_path / "PIT_10314_tableidx_to_laneid_map.json"

@@ -3,7 +3,8 @@
 The XML is read with expat callbacks (no element tree is built, ~2x faster than
 `ElementTree.parse` alone), in the layout argoverse-api's `load_lane_segments_from_xml` reads, but
 stricter (unknown elements or tags, duplicate node ids, a repeated single tag are errors) and
-reporting every problem as a `DataError` with the file, the line and the offending lane/node.
+reporting every problem as a `MapError` (a `DataError`) with the file, the line and the offending
+lane/node: a map problem is the city's, never one sequence's (`on_error: skip` does not skip it).
 Writers produce deterministic bytes and replace their target atomically. Rasters are never read.
 """
 
@@ -18,10 +19,10 @@ from xml.parsers import expat
 
 import numpy as np
 
-from ssl_lanes.errors import DataError
+from ssl_lanes.errors import MapError
 from ssl_lanes.files import atomic_write
 
-from ..constants import halluc_bbox_name, tableidx_name, vector_map_name
+from ..constants import MAX_ABS_COORD, halluc_bbox_name, tableidx_name, vector_map_name
 from ..types import City, CityMap, LaneSegment, TurnDirection
 
 _SINGLE_TAGS = ("has_traffic_control", "turn_direction", "is_intersection",
@@ -78,12 +79,17 @@ def write_vector_map(path: str | Path, segments: Sequence[LaneSegment]) -> None:
     atomic_write(path, lambda f: f.write(data))
 
 
+_ID_RANGE = range(-(2**63), 2**63)  # ids are stored as int64
+
+
 def _int(text: str | None) -> int | None:
-    """`int(text)` (as argoverse-api reads ids), or None when `text` is not an integer."""
+    """`int(text)` (as argoverse-api reads ids), or None when `text` is not an integer that fits
+    int64."""
     try:
-        return int(text)  # type: ignore[arg-type]
+        value = int(text)  # type: ignore[arg-type]
     except (TypeError, ValueError):
         return None
+    return value if value in _ID_RANGE else None
 
 
 def _float(text: str | None) -> float | None:
@@ -93,6 +99,12 @@ def _float(text: str | None) -> float | None:
     except (TypeError, ValueError):
         return None
     return v if isfinite(v) else None
+
+
+def _short(text: object, limit: int = 200) -> str:
+    """`str(text)` cut to `limit` characters (some library messages quote a whole file header)."""
+    text = str(text)
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 class _MapParser:
@@ -112,7 +124,7 @@ class _MapParser:
         self.lists: dict[str, list[int]] = {}
 
     def fail(self, problem: str) -> None:
-        raise DataError(self.path, f"line {self.parser.CurrentLineNumber}: {problem}")
+        raise MapError(self.path, f"line {self.parser.CurrentLineNumber}: {_short(problem, 500)}")
 
     def start(self, name: str, attrs: dict[str, str]) -> None:
         depth = self.depth
@@ -140,7 +152,10 @@ class _MapParser:
     def node(self, attrs: dict[str, str]) -> None:
         node_id, x, y = _int(attrs.get("id")), _float(attrs.get("x")), _float(attrs.get("y"))
         if node_id is None or x is None or y is None:
-            self.fail(f"<node> needs an integer id and finite x, y; got {attrs}")
+            self.fail(f"<node> needs an integer (int64) id and finite x, y; got {attrs}")
+        if abs(x) > MAX_ABS_COORD or abs(y) > MAX_ABS_COORD:
+            self.fail(f"node {node_id} at ({x!r}, {y!r}) is outside the plausible city extent "
+                      f"(|x|, |y| <= {MAX_ABS_COORD:.0f} m)")
         if node_id in self.nodes:
             self.fail(f"duplicate node id {node_id}")
         self.nodes[node_id] = (x, y)
@@ -148,7 +163,7 @@ class _MapParser:
     def way(self, attrs: dict[str, str]) -> None:
         lane = _int(attrs.get("lane_id"))
         if lane is None:
-            self.fail(f"<way> needs an integer lane_id; got {attrs}")
+            self.fail(f"<way> needs an integer lane_id (int64); got {attrs}")
         if lane in self.seen:
             self.fail(f"duplicate lane id {lane}")
         self.seen.add(lane)
@@ -158,7 +173,7 @@ class _MapParser:
     def nd(self, attrs: dict[str, str]) -> None:
         ref = _int(attrs.get("ref"))
         if ref is None:
-            self.fail(f"lane {self.lane}: <nd> needs an integer ref; got {attrs}")
+            self.fail(f"lane {self.lane}: <nd> needs an integer ref (int64); got {attrs}")
         if ref not in self.nodes:
             self.fail(f"lane {self.lane} cites node {ref}, which is not defined before it")
         self.refs.append(ref)
@@ -170,7 +185,7 @@ class _MapParser:
         if k in _LIST_TAGS:
             ref = _int(v)
             if ref is None:
-                self.fail(f"lane {self.lane}: {k} {v!r} is not an integer lane id")
+                self.fail(f"lane {self.lane}: {k} {v!r} is not an integer lane id (int64)")
             self.lists[k].append(ref)
         elif k in _SINGLE_TAGS:
             if k in self.tags:
@@ -188,7 +203,7 @@ class _MapParser:
         lane, tags = self.lane, self.tags
 
         def bad(problem: str) -> None:
-            raise DataError(self.path, f"line {self.lane_line}: lane {lane}: {problem}")
+            raise MapError(self.path, f"line {self.lane_line}: lane {lane}: {_short(problem, 500)}")
 
         missing = [k for k in _SINGLE_TAGS if k not in tags]
         if missing:
@@ -224,12 +239,12 @@ class _MapParser:
 
 
 def read_vector_map(path: str | Path) -> list[LaneSegment]:
-    """The lane segments of a vector-map XML, in file order (raises `DataError`)."""
+    """The lane segments of a vector-map XML, in file order (raises `MapError`)."""
     path = Path(path)
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise DataError(path, f"cannot read vector map: {e.strerror or e}") from e
+        raise MapError(path, f"cannot read vector map: {e.strerror or e}") from e
     parser = expat.ParserCreate()
     handlers = _MapParser(str(path), parser)
     parser.buffer_text = True
@@ -238,8 +253,8 @@ def read_vector_map(path: str | Path) -> list[LaneSegment]:
     try:
         parser.Parse(data, True)
     except expat.ExpatError as e:
-        raise DataError(path, f"malformed XML at line {e.lineno}, column {e.offset}: "
-                              f"{expat.ErrorString(e.code)}") from e
+        raise MapError(path, f"malformed XML at line {e.lineno}, column {e.offset}: "
+                             f"{expat.ErrorString(e.code)}") from e
     return handlers.segments
 
 
@@ -255,27 +270,30 @@ def write_table_index(path: str | Path, lane_ids: Sequence[int] | np.ndarray) ->
 
 
 def read_table_index(path: str | Path) -> np.ndarray:
-    """Lane id of each table row, (L,) int64, from a tableidx JSON (raises `DataError`)."""
+    """Lane id of each table row, (L,) int64, from a tableidx JSON (raises `MapError`)."""
     path = Path(path)
     try:
         obj = json.loads(path.read_bytes())
     except OSError as e:
-        raise DataError(path, f"cannot read table index: {e.strerror or e}") from e
+        raise MapError(path, f"cannot read table index: {e.strerror or e}") from e
     except ValueError as e:
-        raise DataError(path, f"invalid JSON: {e}") from e
+        raise MapError(path, f"invalid JSON: {_short(e)}") from e
+    except RecursionError as e:  # `[[[[...]]]]`: the decoder recurses once per level
+        raise MapError(path, "invalid JSON: nested too deeply") from e
     if not isinstance(obj, dict):
-        raise DataError(path, f"expected a JSON object, got {type(obj).__name__}")
+        raise MapError(path, f"expected a JSON object, got {type(obj).__name__}")
     ids = np.zeros(len(obj), dtype=np.int64)  # keys are distinct, so L in-range keys fill it
     for key, value in obj.items():
         row = _int(key)
         if row is None or not 0 <= row < len(obj) or str(row) != key:
-            raise DataError(path, f"key {key!r} is not a row index 0..{len(obj) - 1}")
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise DataError(path, f"row {key}: lane id {value!r} is not an integer")
+            raise MapError(path, f"key {key!r} is not a row index 0..{len(obj) - 1}")
+        if isinstance(value, bool) or not isinstance(value, int) or value not in _ID_RANGE:
+            raise MapError(path, f"row {key}: lane id {_short(repr(value))} is not an integer "
+                                 "(int64)")
         ids[row] = value
     dup = _first_duplicate(ids)
     if dup is not None:
-        raise DataError(path, f"lane id {dup} appears in more than one row")
+        raise MapError(path, f"lane id {dup} appears in more than one row")
     return ids
 
 
@@ -286,24 +304,29 @@ def write_bbox_table(path: str | Path, bbox: np.ndarray) -> None:
 
 
 def read_bbox_table(path: str | Path) -> np.ndarray:
-    """The (L, 4) float64 [x_min, y_min, x_max, y_max] table of a bbox npy (raises `DataError`)."""
+    """The (L, 4) float64 [x_min, y_min, x_max, y_max] table of a bbox npy (raises `MapError`)."""
     path = Path(path)
     try:
         table = np.load(path, allow_pickle=False)
     except OSError as e:
-        raise DataError(path, f"cannot read bbox table: {e.strerror or e}") from e
-    except ValueError as e:
-        raise DataError(path, f"not a numeric .npy array: {e}") from e
+        raise MapError(path, f"cannot read bbox table: {e.strerror or e}") from e
+    except (ValueError, RecursionError) as e:
+        raise MapError(path, f"not a numeric .npy array: {_short(e)}") from e
     if table.ndim != 2 or table.shape[1] != 4:
-        raise DataError(path, f"shape {table.shape}, expected (L, 4)")
+        raise MapError(path, f"shape {table.shape}, expected (L, 4)")
     if not np.issubdtype(table.dtype, np.floating):
-        raise DataError(path, f"dtype {table.dtype}, expected float")
+        raise MapError(path, f"dtype {table.dtype}, expected float")
     table = table.astype(np.float64)
     bad = (~np.isfinite(table).all(axis=1) | (table[:, 0] > table[:, 2])
            | (table[:, 1] > table[:, 3]))
     if bad.any():
-        raise DataError(path, f"row {int(np.flatnonzero(bad)[0])} is not a finite "
-                              f"[x_min, y_min, x_max, y_max] box: {table[bad][0].tolist()}")
+        raise MapError(path, f"row {int(np.flatnonzero(bad)[0])} is not a finite "
+                             f"[x_min, y_min, x_max, y_max] box: {table[bad][0].tolist()}")
+    far = (np.abs(table) > MAX_ABS_COORD).any(axis=1)
+    if far.any():
+        raise MapError(path, f"row {int(np.flatnonzero(far)[0])} {table[far][0].tolist()} is "
+                             f"outside the plausible city extent (|x|, |y| <= "
+                             f"{MAX_ABS_COORD:.0f} m)")
     return table
 
 
@@ -334,13 +357,13 @@ def build_city_map(map_dir: str | Path, city: City) -> CityMap:
     city = City(city)
     xml, js, npy = map_paths(map_dir, city)
     if not xml.is_file():
-        raise DataError(xml, "vector map is missing")
+        raise MapError(xml, "vector map is missing")
     segments = read_vector_map(xml)
     if not js.exists() and not npy.exists():
         return CityMap.from_segments(city, segments, source=str(xml))
     for p in (js, npy):
         if not p.exists():
-            raise DataError(p, "missing (the table JSON and bbox npy come as a pair)")
+            raise MapError(p, "missing (the table JSON and bbox npy come as a pair)")
     return city_map_from_table(city, xml, segments, js, read_table_index(js),
                                npy, read_bbox_table(npy))
 
@@ -349,16 +372,16 @@ def city_map_from_table(city: City, xml: Path, segments: Sequence[LaneSegment], 
                         ids: np.ndarray, npy: Path, table: np.ndarray) -> CityMap:
     """The map of `segments` in the row order of a read table pair, after cross-checks."""
     if len(table) != len(ids):
-        raise DataError(npy, f"{len(table)} rows but {js.name} has {len(ids)}")
+        raise MapError(npy, f"{len(table)} rows but {js.name} has {len(ids)}")
     by_id = {s.id: s for s in segments}
     unknown = [int(i) for i in ids if int(i) not in by_id]
     if unknown:
-        raise DataError(js, f"{len(unknown)} lane id(s) not in {xml.name}, e.g. {unknown[0]}")
+        raise MapError(js, f"{len(unknown)} lane id(s) not in {xml.name}, e.g. {unknown[0]}")
     if len(ids) != len(segments):
         listed = set(ids.tolist())
         absent = [s.id for s in segments if s.id not in listed]
-        raise DataError(js, f"{len(absent)} lane id(s) of {xml.name} have no row, "
-                            f"e.g. {absent[0]}")
+        raise MapError(js, f"{len(absent)} lane id(s) of {xml.name} have no row, "
+                           f"e.g. {absent[0]}")
     ordered = tuple(by_id[int(i)] for i in ids)
     return CityMap(city=City(city), segments=ordered, halluc_bbox=table, source=str(xml))
 

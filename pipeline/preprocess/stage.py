@@ -77,10 +77,13 @@ def _process_shard(job: _Job, index: int, files: list[tuple[str, bytes]]) -> Sha
             t1 = time.perf_counter()
             records, track_ids = [], []
             for item in parsed:
+                # A map error (MapError) is the city's, not this sequence's: it fails the stage
+                # even under on_error: skip, so the map is loaded outside the skip handler.
+                city_map = None if isinstance(item, DataError) else dataset.city_map(item.city)
                 try:
                     if isinstance(item, DataError):
                         raise item
-                    rec = preprocess_scene(item, dataset.city_map(item.city), cfg, with_future)
+                    rec = preprocess_scene(item, city_map, cfg, with_future)
                 except DataError as err:
                     if job.params.on_error == "fail":
                         raise

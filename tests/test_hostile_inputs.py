@@ -1,0 +1,365 @@
+"""Hostile inputs: each bad root ends in one clear line from both `validate` and `preprocess`.
+
+Every case builds a small root from the `dataset_root` fixture (hand-built maps and CSVs), damages
+one file, and runs both commands through the CLI: validate must name the file and exit 1,
+preprocess must print one line naming it and exit non-zero without writing its output (or both
+must accept the root, for the cases that are only warnings or fine as they are).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import pickle
+import re
+import tarfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ssl_lanes.cli import main
+from ssl_lanes.errors import DataError, MapError
+from ssl_lanes.pipeline.argoverse import forecasting as fc
+from ssl_lanes.pipeline.argoverse import map_files as mf
+from ssl_lanes.pipeline.constants import MAP_DIR, SPLIT_DIRS, SPLIT_TARBALLS
+from ssl_lanes.pipeline.shards import iter_scenes
+from ssl_lanes.pipeline.types import City, CityMap
+from ssl_lanes.pipeline.validate import validate_root
+
+BOM = b"\xef\xbb\xbf"
+TQDM = re.compile(r"^preprocess \w+: .*scene")  # the progress bar, not an error line
+
+
+@dataclasses.dataclass
+class Outcome:
+    validate_code: int
+    validate_out: str
+    preprocess_code: int
+    preprocess_err: list[str]  # stderr lines of preprocess
+    out: Path
+
+    def preprocess_error(self) -> str:
+        """The one line preprocess printed (asserting there is exactly one, and no traceback)."""
+        assert self.preprocess_code != 0
+        assert len(self.preprocess_err) == 1, self.preprocess_err
+        assert "Traceback" not in self.preprocess_err[0]
+        return self.preprocess_err[0]
+
+
+def run_both(root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], split: str,
+             on_error: str = "fail", workers: int = 1) -> Outcome:
+    """`ssl-lanes validate ROOT` and `ssl-lanes preprocess --split SPLIT` on the same root."""
+    cfg = tmp_path / "params.yaml"
+    cfg.write_text(f"preprocess:\n  on_error: {on_error}\n")
+    capsys.readouterr()
+    v = main(["--params", str(cfg), "validate", str(root)])
+    v_out = capsys.readouterr().out
+    out = tmp_path / "shards"
+    p = main(["--params", str(cfg), "preprocess", "--split", split, "--root", str(root),
+              "--out", str(out), "--workers", str(workers)])
+    err = [line for line in capsys.readouterr().err.splitlines()
+           if line.strip() and not TQDM.match(line)]
+    return Outcome(v, v_out, p, err, out)
+
+
+def problem_lines(report_text: str) -> list[str]:
+    lines = report_text.splitlines()
+    if not any(line.strip().startswith("problems (") for line in lines):
+        return []
+    start = next(i for i, line in enumerate(lines) if line.strip().startswith("problems ("))
+    return [line.strip() for line in lines[start + 1:] if line.startswith("    ")]
+
+
+def replace_field(path: Path, match: str, column: int, value: str) -> int:
+    """Set `column` of the first line containing `match` to `value`; its 1-based line number."""
+    lines = path.read_text().splitlines()
+    n = next(i for i, line in enumerate(lines) if match in line)
+    fields = lines[n].split(",")
+    fields[column] = value
+    lines[n] = ",".join(fields)
+    path.write_text("\n".join(lines) + "\n")
+    return n + 1
+
+
+OTHERS = "00000000-0000-0000-0000-0000000b0001"
+
+
+# --- 1. numbers stay finite and plausible -----------------------------------------------------
+
+
+@pytest.mark.parametrize(("column", "value", "needle"), [
+    (3, "1e300", "X 1e+300 is outside the plausible city extent"),
+    (4, "-1e39", "Y -1e+39 is outside"),  # finite in float64, -inf in float32
+    (3, "1000000.5", "X 1000000.5 is outside"),
+    (3, "NaN", "X missing or not finite"),
+    (4, "inf", "Y missing or not finite"),
+    (3, "-Infinity", "X missing or not finite"),
+])
+def test_implausible_coordinate_fails_both(dataset_root: Path, tmp_path: Path, capsys,
+                                           column: int, value: str, needle: str) -> None:
+    bad = dataset_root / "train/data/10.csv"
+    line = replace_field(bad, f",{OTHERS},OTHERS,", column, value)
+    res = run_both(dataset_root, tmp_path, capsys, "train")
+    assert res.validate_code == 1
+    [problem] = problem_lines(res.validate_out)
+    assert problem.startswith(f"{bad}: line {line}: {needle}")
+    assert res.preprocess_error().endswith(problem)
+    assert not res.out.joinpath("train").exists()
+
+
+def test_coordinate_extent_boundary() -> None:
+    rows = ["10.0,a,AGENT,{},-1000000.0,MIA", "10.1,a,AGENT,0.0,0.0,MIA"]
+    text = "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n" + "\n".join(rows) + "\n"
+    seq = fc.parse_forecasting_csv(text.format("1000000.0").encode(), "1.csv")
+    assert seq.xy[0].tolist() == [1e6, -1e6]
+    with pytest.raises(DataError, match=r"^1\.csv: line 2: X 1000000\.0000001 is outside"):
+        fc.parse_forecasting_csv(text.format("1000000.0000001").encode(), "1.csv")
+
+
+def test_implausible_map_coordinate(tmp_path: Path, tiny_segments) -> None:
+    xml = tmp_path / "m.xml"
+    mf.write_vector_map(xml, tiny_segments)
+    xml.write_text(xml.read_text().replace('x="5.0"', 'x="1e300"', 1))
+    with pytest.raises(MapError, match="outside the plausible city extent"):
+        mf.read_vector_map(xml)
+    npy = tmp_path / "b.npy"
+    np.save(npy, np.array([[0.0, 0.0, 1.0, 1.0], [0.0, 0.0, 1.0, 2e6]]))
+    with pytest.raises(MapError, match="row 1 .* outside the plausible city extent"):
+        mf.read_bbox_table(npy)
+
+
+@pytest.mark.filterwarnings("error")  # no RuntimeWarning (overflow) on the way to the error
+def test_extreme_values_give_one_short_line(tmp_path: Path, tiny_segments) -> None:
+    header = "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n"
+    with pytest.raises(DataError, match=r"^1\.csv: TIMESTAMP gap of inf s between steps 0 and 1"):
+        fc.parse_forecasting_csv(f"{header}-1e308,a,AGENT,0,0,MIA\n1e308,a,AGENT,0,0,MIA\n"
+                                 .encode(), "1.csv")
+    with pytest.raises(DataError, match="Expected 6 columns") as info:
+        fc.parse_forecasting_csv(f"{header}10.0,a,AGENT,0,0,MIA{',x' * 100_000}\n".encode(),
+                                 "1.csv")
+    assert len(str(info.value)) < 400
+    xml = tmp_path / "m.xml"
+    mf.write_vector_map(xml, tiny_segments)
+    xml.write_text(xml.read_text().replace('v="NONE"', f'v="{"N" * 1_000_000}"', 1))
+    with pytest.raises(MapError, match="turn_direction is 'NNN") as info:
+        mf.read_vector_map(xml)
+    assert "\n" not in str(info.value) and len(str(info.value)) < 700
+
+
+# --- 2. timestamps are 10 Hz -------------------------------------------------------------------
+
+
+def _retimed(sequence_factory, timestamps: np.ndarray, seq_id: int = 10):
+    seq = sequence_factory(seq_id, City.PIT)
+    return dataclasses.replace(seq, timestamps=np.asarray(timestamps, dtype=np.float64))
+
+
+T0 = 315969904.5
+STEPS = np.arange(50)
+
+
+@pytest.mark.parametrize(("timestamps", "needle"), [
+    (T0 + 0.1 * STEPS + np.where(STEPS >= 20, 1.0, 0.0),  # a 1.1 s hole between steps 19, 20
+     "TIMESTAMP gap of 1.1 s between steps 19 and 20"),
+    (T0 + 1.0 * STEPS, "TIMESTAMP gap of 1 s between steps 0 and 1"),  # 1 Hz
+    (T0 + 0.05 * STEPS, "TIMESTAMP gap of 0.05 s between steps 0 and 1"),  # 20 Hz
+    (T0 + 0.1 * STEPS + np.where(STEPS >= 49, 0.1, 0.0),  # one dropped frame at the end
+     "TIMESTAMP gap of 0.2 s between steps 48 and 49"),
+    (T0 + 0.1 * STEPS + np.where(STEPS >= 7, 0.021, 0.0),  # just past the tolerance
+     "TIMESTAMP gap of 0.121 s between steps 6 and 7"),
+])
+def test_timestamps_not_10hz_fail_both(dataset_root: Path, tmp_path: Path, capsys,
+                                       sequence_factory, timestamps: np.ndarray,
+                                       needle: str) -> None:
+    bad = dataset_root / "train/data/10.csv"
+    fc.write_forecasting_csv(bad, _retimed(sequence_factory, timestamps))
+    res = run_both(dataset_root, tmp_path, capsys, "train")
+    assert res.validate_code == 1
+    [line] = problem_lines(res.validate_out)
+    assert line.startswith(f"{bad}: {needle}") and "expected 0.1 s +/- 0.02 s (10 Hz)" in line
+    assert res.preprocess_error().endswith(line)
+    assert not res.out.joinpath("train").exists()
+
+
+def test_jittered_10hz_timestamps_pass(dataset_root: Path, tmp_path: Path, capsys,
+                                       sequence_factory) -> None:
+    """Gaps of 0.1 s ± 19 ms (as jittered as the tolerance allows) and a timestamp written
+    twice for two tracks are accepted; steps stay timestamp ranks."""
+    rng = np.random.default_rng(0)
+    gaps = 0.1 + rng.uniform(-0.019, 0.019, 49)
+    gaps[:2] = (0.0805, 0.1195)
+    ts = T0 + np.r_[0.0, np.cumsum(gaps)]
+    path = dataset_root / "train/data/10.csv"
+    fc.write_forecasting_csv(path, _retimed(sequence_factory, ts))
+    seq = fc.parse_forecasting_csv(path.read_bytes(), str(path), 50)
+    np.testing.assert_array_equal(seq.timestamps, ts)
+    res = run_both(dataset_root, tmp_path, capsys, "train")
+    assert (res.validate_code, res.preprocess_code) == (0, 0), res.preprocess_err
+    assert res.validate_out.rstrip().endswith("OK")
+
+
+def test_synthetic_generator_timestamps_pass(tmp_path: Path, capsys) -> None:
+    root = tmp_path / "synth"
+    assert main(["--params", str(tmp_path / "none.yaml"), "synth", "--profile", "tiny",
+                 "--out", str(root), "--train", "4", "--val", "2", "--test", "2",
+                 "--workers", "1"]) == 0
+    report = validate_root(root)
+    assert report.problems == [] and report.sequences == {"train": 4, "val": 2, "test": 2}
+
+
+# --- 3. one sequence id, one file ---------------------------------------------------------------
+
+
+def test_duplicate_sequence_id_in_folder_fails_both(dataset_root: Path, tmp_path: Path,
+                                                    capsys) -> None:
+    folder = dataset_root / "train/data"
+    (folder / "0010.csv").write_bytes((folder / "10.csv").read_bytes())
+    first, second = folder / "0010.csv", folder / "10.csv"  # listing order: (id, name)
+    expected = f"{second}: duplicate sequence id 10 (also {first})"
+    with pytest.raises(DataError) as info:
+        fc.list_sequences(dataset_root, "train")
+    assert str(info.value) == expected
+    for on_error in ("fail", "skip"):
+        res = run_both(dataset_root, tmp_path, capsys, "train", on_error=on_error)
+        assert res.validate_code == 1 and problem_lines(res.validate_out) == [expected]
+        assert res.preprocess_error().endswith(expected)
+        assert not res.out.joinpath("train").exists()
+
+
+def test_duplicate_sequence_id_in_tarball_fails_both(dataset_root: Path, tmp_path: Path,
+                                                     capsys) -> None:
+    root = tmp_path / "tar_root"
+    root.mkdir()
+    (root / MAP_DIR).symlink_to(dataset_root / MAP_DIR)
+    tarball = root / SPLIT_TARBALLS["val"]
+    data = (dataset_root / "val/data/7.csv").read_bytes()
+    with tarfile.open(tarball, "w:gz") as tar:
+        for name in ("7", "07"):
+            info = tarfile.TarInfo(f"val/data/{name}.csv")
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    expected = (f"{tarball}:val/data/07.csv: duplicate sequence id 7 "
+                f"(also {tarball}:val/data/7.csv)")
+    res = run_both(root, tmp_path, capsys, "val")
+    assert res.validate_code == 1 and problem_lines(res.validate_out) == [expected]
+    assert res.preprocess_error().endswith(expected)
+
+
+# --- 4. deeply nested JSON ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("text", [
+    "[" * 100_000 + "]" * 100_000,
+    '{"0": ' + "{\"a\": " * 50_000 + "1" + "}" * 50_000 + "}",
+])
+def test_deeply_nested_table_index_fails_both(dataset_root: Path, tmp_path: Path, capsys,
+                                              text: str) -> None:
+    js = mf.map_paths(dataset_root / MAP_DIR, City.MIA)[1]
+    js.write_text(text)
+    with pytest.raises(MapError, match="nested too deeply"):
+        mf.read_table_index(js)
+    res = run_both(dataset_root, tmp_path, capsys, "val")  # val 7 is a MIA sequence
+    assert res.validate_code == 1
+    assert [line for line in problem_lines(res.validate_out) if "nested" in line] == [
+        f"{js}: invalid JSON: nested too deeply"]
+    assert res.preprocess_error().endswith(f"{js.resolve()}: invalid JSON: nested too deeply")
+
+
+def test_deeply_nested_npy_header(tmp_path: Path) -> None:
+    npy = tmp_path / "b.npy"
+    np.save(npy, np.zeros((2, 4)))
+    raw = npy.read_bytes()
+    header = "{'descr': '<f8', 'fortran_order': False, 'shape': " + "(" * 3000 + ")" * 3000 + "}"
+    header = header.ljust(((len(header) + 11) // 64 + 1) * 64 - 11) + "\n"
+    npy.write_bytes(raw[:6] + b"\x02\x00" + len(header).to_bytes(4, "little")
+                    + header.encode() + raw[-64:])
+    with pytest.raises(MapError, match="not a numeric .npy array"):
+        mf.read_bbox_table(npy)
+
+
+# --- 5. a map error is not a sequence error ------------------------------------------------------
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_broken_map_fails_preprocess_even_under_skip(dataset_root: Path, tmp_path: Path,
+                                                     capsys, workers: int) -> None:
+    xml = mf.map_paths(dataset_root / MAP_DIR, City.PIT)[0]
+    xml.write_bytes(xml.read_bytes()[:-100])
+    res = run_both(dataset_root, tmp_path, capsys, "train", on_error="skip", workers=workers)
+    assert res.validate_code == 1
+    [line] = problem_lines(res.validate_out)
+    assert line.startswith(f"{xml}: malformed XML")
+    err = res.preprocess_error()
+    assert err.endswith(f"{xml.resolve()}{line[len(str(xml)):]}")
+    assert not res.out.joinpath("train").exists()
+
+
+def test_skip_still_skips_sequence_errors_next_to_a_good_map(dataset_root: Path,
+                                                             tmp_path: Path, capsys) -> None:
+    bad = dataset_root / "train/data/10.csv"
+    replace_field(bad, f",{OTHERS},OTHERS,", 3, "abc")
+    res = run_both(dataset_root, tmp_path, capsys, "train", on_error="skip")
+    assert res.validate_code == 1 and res.preprocess_code == 0
+    assert "10.csv" in (res.out / "train/report.json").read_text()
+
+
+def test_map_errors_are_data_errors_and_survive_pickling() -> None:
+    err = pickle.loads(pickle.dumps(MapError("m/x.xml", "malformed XML")))
+    assert type(err) is MapError and isinstance(err, DataError)
+    assert (err.path, err.problem, str(err)) == ("m/x.xml", "malformed XML",
+                                                 "m/x.xml: malformed XML")
+
+
+# --- 6. self-referencing lanes warn; a UTF-8 BOM is accepted --------------------------------------
+
+
+def test_lane_listed_as_its_own_successor_warns(dataset_root: Path, tmp_path: Path, capsys,
+                                                tiny_segments, sequence_factory) -> None:
+    """Validate warns (one line per map); preprocess keeps the self-loop as a lane-graph edge."""
+    seq = sequence_factory(10, City.PIT)
+    agent_19 = seq.xy[(seq.row_track == 0) & (seq.row_step == 19)][0]
+    fc.write_forecasting_csv(dataset_root / "train/data/10.csv", dataclasses.replace(
+        seq, xy=seq.xy - agent_19 + [15.0, 0.0]))  # the AGENT on lane 11 at step 19
+    segs = list(tiny_segments)
+    segs[1] = dataclasses.replace(segs[1], successors=(*segs[1].successors, segs[1].id))
+    segs[2] = dataclasses.replace(segs[2], predecessors=(segs[2].id, *segs[2].predecessors))
+    mf.write_map_files(dataset_root / MAP_DIR, CityMap.from_segments(City.PIT, segs))
+    xml = mf.map_paths(dataset_root / MAP_DIR, City.PIT)[0]
+    report = validate_root(dataset_root)
+    assert report.problems == []
+    assert [(p, m) for p, m in report.warnings if "themselves" in m] == [
+        (str(xml), "2 lane(s) list themselves as their own successor or predecessor: "
+                   "lane 11 (successor), lane 12 (predecessor)")]
+    res = run_both(dataset_root, tmp_path, capsys, "train")
+    assert (res.validate_code, res.preprocess_code) == (0, 0), res.preprocess_err
+    [scene] = [s for s in iter_scenes(res.out / "train") if int(s["seq_id"]) == 10]
+    row = {int(lane): i for i, lane in enumerate(scene["lane_ids"])}
+    assert [row[11], row[11]] in scene["suc_pairs"].tolist()
+    assert [row[12], row[12]] in scene["pre_pairs"].tolist()
+
+
+def test_utf8_bom_before_header_is_accepted(dataset_root: Path, tmp_path: Path, capsys) -> None:
+    plain = {p.name: p.read_bytes() for p in (dataset_root / "train/data").iterdir()}
+    want = {int(n[:-4]): fc.parse_forecasting_csv(d, n, 50) for n, d in plain.items()}
+    for name, data in plain.items():
+        if name != "100.csv":  # a mix of files with and without a BOM in one batch
+            data = BOM + data.replace(b"\n", b"\r\n") if name == "2.csv" else BOM + data
+        (dataset_root / "train/data" / name).write_bytes(data)
+    tarball = tmp_path / "tar_root" / SPLIT_TARBALLS["train"]
+    tarball.parent.mkdir()
+    with tarfile.open(tarball, "w:gz") as tar:
+        for path in sorted((dataset_root / "train/data").iterdir()):
+            info = tarfile.TarInfo(f"{SPLIT_DIRS['train']}/{path.name}")
+            info.size = path.stat().st_size
+            tar.addfile(info, io.BytesIO(path.read_bytes()))
+    for root in (dataset_root, tarball.parent):
+        got = list(fc.iter_split(root, "train"))
+        assert sorted(s.seq_id for s in got) == sorted(want)
+        for seq in got:
+            ref = want[seq.seq_id]
+            for name in ("timestamps", "object_types", "row_track", "row_step", "xy"):
+                np.testing.assert_array_equal(getattr(seq, name), getattr(ref, name))
+            assert (seq.city, seq.track_ids) == (ref.city, ref.track_ids)
+    res = run_both(dataset_root, tmp_path, capsys, "train")
+    assert (res.validate_code, res.preprocess_code) == (0, 0), res.preprocess_err
