@@ -7,8 +7,9 @@ The batch: the first `--scenes` scenes of a shard folder (`--shards`, e.g. the `
 profile preprocessed), or random scenes of 133 lanes × 9 nodes (≈ 1,200 nodes, dilated pre/suc,
 left/right) and ~15 actors each. Reports the median seconds of forward + backward (prediction
 loss) and of no-grad inference, and the process's peak RSS. `--reference` alternates each timed
-step with the LaneGCN-style loop implementation from tests/test_model.py on the same batch and
-prints the ratio (this machine is noisy; the ratio is the comparable figure).
+step with the LaneGCN-style loop implementation (`ssl_lanes.testing.reference_forward`, the
+oracle of tests/test_model.py) on the same batch and prints the ratio (this machine is noisy; the
+ratio is the comparable figure).
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import argparse
 import itertools
 import resource
 import statistics
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -26,7 +26,8 @@ import numpy as np
 import torch
 
 from ssl_lanes.pipeline.shards import iter_scenes
-from ssl_lanes.train.batch import SceneBatch, collate, random_scene
+from ssl_lanes.testing import random_scene, reference_forward
+from ssl_lanes.train.batch import SceneBatch, collate
 from ssl_lanes.train.losses import prediction_loss
 from ssl_lanes.train.model import SSLLanesNet
 
@@ -68,9 +69,6 @@ def main() -> None:
     model = SSLLanesNet()
     runs: dict[str, Callable[[SceneBatch], dict[str, torch.Tensor]]] = {"fast": model}
     if args.reference:
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-        from test_model import reference_forward
-
         runs["reference"] = lambda b: reference_forward(model, b)
     times: dict[str, list[float]] = {name: [] for name in runs}
     for forward in runs.values():  # warm-up

@@ -1,7 +1,7 @@
 """Per-scene preprocessing compute cost (no I/O), by phase, on dense synthetic scenes.
 
 Maps: `pipeline.synth.roads.generate_city` with the "dense" profile when available, else the
-random street grid of `tests/tiny_maps.py` tuned to ~1,150 nodes per scene. Scenes: an AGENT on
+random street grid of `ssl_lanes/testing.py` tuned to ~1,150 nodes per scene. Scenes: an AGENT on
 a random lane plus ~30 other tracks. Prints ms/scene per phase and for `preprocess_scene`.
 
     python benchmarks/preprocess_compute.py [--scenes 200] [--maps synth|grid] [--nodes 1000 1300]
@@ -10,9 +10,7 @@ a random lane plus ~30 other tracks. Prints ms/scene per phase and for `preproce
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -20,9 +18,7 @@ from ssl_lanes.pipeline.preprocess import PreprocessConfig, d2i_labels, preproce
 from ssl_lanes.pipeline.preprocess import lane_graph as lg
 from ssl_lanes.pipeline.preprocess.scene import normalise_scene
 from ssl_lanes.pipeline.types import City, CityMap
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from tiny_maps import random_city_map, random_sequence  # noqa: E402
+from ssl_lanes.testing import random_city_map, random_sequence
 
 PHASES = ("normalise", "lane query", "nodes", "lane pairs", "dilation", "left/right", "d2i")
 
@@ -33,7 +29,7 @@ def dense_maps(rng: np.random.Generator, kind: str) -> tuple[str, list[CityMap]]
             raise ImportError
         from ssl_lanes.pipeline.synth.roads import generate_city, road_profile
     except ImportError:
-        return "random grid (tests/tiny_maps.py)", [random_city_map(
+        return "random grid (ssl_lanes/testing.py)", [random_city_map(
             rng, n_streets=8, block=100.0, pieces=3, max_lanes=2, turn_prob=0.6)]
     profile = road_profile("dense")
     return "synth.roads dense", [CityMap.from_segments(c, generate_city(c, profile, rng))

@@ -7,10 +7,10 @@ from dataclasses import replace
 import networkx as nx
 import numpy as np
 import pytest
-from tiny_maps import random_city_map, tiny_map
 
 from ssl_lanes.pipeline.preprocess import PreprocessConfig, build_lane_graph, d2i_labels, lane_hops
 from ssl_lanes.pipeline.types import CityMap
+from ssl_lanes.testing import random_city_map, tiny_map
 
 CFG = PreprocessConfig()
 

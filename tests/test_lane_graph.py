@@ -8,7 +8,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from tiny_maps import lane, make_sequence, random_city_map, random_sequence, tiny_map
 
 from ssl_lanes.pipeline.preprocess import (
     LaneGraph,
@@ -19,6 +18,7 @@ from ssl_lanes.pipeline.preprocess import (
     to_scene,
 )
 from ssl_lanes.pipeline.types import City, CityMap, LaneSegment, ObjectType
+from ssl_lanes.testing import lane, make_sequence, random_city_map, random_sequence, tiny_map
 
 CFG = PreprocessConfig()
 

@@ -1,109 +1,17 @@
-"""SSLLanesNet: parameter counts, batching, equality with a LaneGCN-style loop implementation."""
+"""SSLLanesNet: parameter counts, batching, equality with a LaneGCN-style loop implementation
+(`ssl_lanes.testing.reference_forward`)."""
 
 from __future__ import annotations
-
-import contextlib
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
-from torch import Tensor, nn
+from torch import nn
 
-from ssl_lanes.train.batch import SceneBatch, collate, random_scene
-from ssl_lanes.train.layers import GroupNorm1, pair_index
-from ssl_lanes.train.model import MapNet, SSLLanesNet
-
-# --------------------------------------------------------------------------------------------
-# Reference: the published LaneGCN forward (per-scene loops, per-relation index_add, per-pair
-# full context linear, one loop iteration per mode head, native GroupNorm), on the same modules.
-# Its Att counts offsets for every scene (the published code skipped scenes without pairs).
-# benchmarks/model_step.py imports `reference_forward` for its speed ratio.
-# --------------------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def native_group_norm() -> Iterator[None]:
-    """Run GroupNorm1 through nn.GroupNorm's own forward (F.group_norm) inside the block."""
-    fast = GroupNorm1.forward
-    GroupNorm1.forward = nn.GroupNorm.forward  # type: ignore[method-assign]
-    try:
-        yield
-    finally:
-        GroupNorm1.forward = fast  # type: ignore[method-assign]
-
-
-def _split(x: Tensor, offsets: Tensor) -> list[Tensor]:
-    return list(torch.split(x, torch.diff(offsets).tolist()))
-
-
-def reference_pairs(agt_ctrs: list[Tensor], ctx_ctrs: list[Tensor],
-                    dist_th: float) -> tuple[Tensor, Tensor]:
-    hi, wi = [], []
-    hi_count = wi_count = 0
-    for a, c in zip(agt_ctrs, ctx_ctrs, strict=True):
-        dist = torch.sqrt(((a.view(-1, 1, 2) - c.view(1, -1, 2)) ** 2).sum(2))
-        idcs = torch.nonzero(dist <= dist_th, as_tuple=False)
-        hi.append(idcs[:, 0] + hi_count)
-        wi.append(idcs[:, 1] + wi_count)
-        hi_count += len(a)
-        wi_count += len(c)
-    return torch.cat(hi), torch.cat(wi)
-
-
-def reference_att(att: nn.Module, agts: Tensor, agt_ctrs: list[Tensor], ctx: Tensor,
-                  ctx_ctrs: list[Tensor], dist_th: float) -> Tensor:
-    hi, wi = reference_pairs(agt_ctrs, ctx_ctrs, dist_th)
-    dist = att.dist(torch.cat(agt_ctrs)[hi] - torch.cat(ctx_ctrs)[wi])
-    query = att.query(agts[hi])
-    msg = att.ctx(torch.cat((dist, query, ctx[wi]), 1))
-    out = att.agt(agts).index_add(0, hi, msg)
-    out = att.linear(F.relu(att.norm(out)))
-    return F.relu(out + agts)
-
-
-def reference_map_net(net: MapNet, batch: SceneBatch, ctrs: Tensor, feats: Tensor) -> Tensor:
-    feat = F.relu(net.input(ctrs) + net.seg(feats))
-    res = feat
-    edges = {**{f"pre{s}": e for s, e in enumerate(batch.pre)},
-             **{f"suc{s}": e for s, e in enumerate(batch.suc)},
-             "left": batch.left, "right": batch.right}
-    for i in range(len(net.fuse["ctr"])):
-        temp = net.fuse["ctr"][i](feat)
-        for key, e in edges.items():
-            temp = temp.index_add(0, e[:, 0], net.fuse[key][i](feat[e[:, 1]]))
-        feat = net.fuse["ctr2"][i](F.relu(net.fuse["norm"][i](temp)))
-        feat = F.relu(feat + res)
-        res = feat
-    return feat
-
-
-def reference_forward(model: SSLLanesNet, batch: SceneBatch) -> dict[str, Tensor]:
-    cfg = model.config
-    with native_group_norm():
-        actors = model.actor_net(batch.actor_feats)
-        nodes = reference_map_net(model.map_net, batch, batch.node_ctrs, batch.node_feats)
-        actor_ctrs = _split(batch.actor_ctrs, batch.actor_offsets)
-        node_ctrs = _split(batch.node_ctrs, batch.node_offsets)
-        for att in model.m2a.att:
-            actors = reference_att(att, actors, actor_ctrs, nodes, node_ctrs, cfg.m2a_dist)
-        for att in model.a2a.att:
-            actors = reference_att(att, actors, actor_ctrs, actors, actor_ctrs, cfg.a2a_dist)
-        pred = model.pred_net
-        reg = torch.stack([head(actors) for head in pred.pred], 1)
-        reg = reg.view(reg.shape[0], reg.shape[1], -1, 2) + batch.actor_ctrs[:, None, None]
-        ad, n, m = pred.att_dest, actors.shape[1], reg.shape[1]
-        dist = ad.dist((batch.actor_ctrs.unsqueeze(1) - reg[:, :, -1].detach()).view(-1, 2))
-        feats = ad.agt(torch.cat((dist, actors.unsqueeze(1).repeat(1, m, 1).view(-1, n)), 1))
-        cls = pred.cls(feats).view(-1, m)
-    cls, order = cls.sort(1, descending=True)
-    rows = torch.arange(len(order)).view(-1, 1).repeat(1, m).view(-1)
-    reg = reg[rows, order.view(-1)].view(cls.shape[0], m, -1, 2)
-    return {"reg": reg, "cls": cls, "actor_feat": actors, "node_feat": nodes}
-
-
-# --------------------------------------------------------------------------------------------
+from ssl_lanes.testing import random_scene, reference_forward, reference_pairs
+from ssl_lanes.train.batch import collate
+from ssl_lanes.train.layers import pair_index
+from ssl_lanes.train.model import SSLLanesNet
 
 
 def _scenes(seed: int = 0) -> list[dict[str, np.ndarray]]:
@@ -180,13 +88,16 @@ def test_matches_reference_and_gradients(model: SSLLanesNet) -> None:
     gen = torch.Generator().manual_seed(0)
     fast, ref = model(batch), reference_forward(model, batch)
     weights = {k: torch.randn(v.shape, dtype=torch.float64, generator=gen) for k, v in fast.items()}
+    for k in weights:
+        torch.testing.assert_close(fast[k], ref[k], rtol=1e-10, atol=1e-10, msg=k)
     grads = []
-    for out in (fast, ref):
-        for k in weights:
-            torch.testing.assert_close(out[k], ref[k], rtol=1e-10, atol=1e-10, msg=k)
+    for out in (fast, ref):  # the same weighted sum of each implementation's outputs
         model.zero_grad()
         sum((out[k] * w).sum() for k, w in weights.items()).backward()
-        grads.append({n: p.grad.clone() for n, p in model.named_parameters()})
+        grads.append({n: p.grad.clone() for n, p in model.named_parameters()
+                      if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys()
+    assert len(grads[0]) == len(list(model.parameters()))  # every parameter gets a gradient
     for name, grad in grads[0].items():
         torch.testing.assert_close(grad, grads[1][name], rtol=1e-9, atol=1e-10, msg=name)
 

@@ -14,7 +14,8 @@ from torch import Tensor
 
 from ssl_lanes.errors import ConfigError
 from ssl_lanes.params import PRETEXT_TASKS, D2IParams, ManeuverTaskParams, MaskParams, Params
-from ssl_lanes.train.batch import SceneBatch, collate, random_scene
+from ssl_lanes.testing import random_scene
+from ssl_lanes.train.batch import SceneBatch, collate
 from ssl_lanes.train.model import SSLLanesNet
 from ssl_lanes.train.pretext import (
     TASKS,

@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from tiny_maps import make_sequence, random_city_map, random_sequence
 
 from ssl_lanes.errors import ConfigError, DataError
 from ssl_lanes.pipeline.preprocess import (
@@ -17,6 +16,7 @@ from ssl_lanes.pipeline.preprocess import (
     to_world,
 )
 from ssl_lanes.pipeline.types import ForecastingSequence, ObjectType
+from ssl_lanes.testing import make_sequence, random_city_map, random_sequence
 
 CFG = PreprocessConfig()
 STEPS = np.arange(50)

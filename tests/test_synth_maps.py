@@ -225,12 +225,13 @@ def _approach_groups(segs: list[LaneSegment]) -> list[list[LaneSegment]]:
     return groups
 
 
-def _check_turn_lanes(segs: list[LaneSegment]) -> int:
+def _check_turn_lanes(segs: list[LaneSegment]) -> tuple[int, int]:
     """At arms with a straight exit every approach lane goes straight, left turns leave from the
     innermost lane only and right turns from the outermost only; a connector's traffic control
-    equals that of its approach lane. Returns the number of arms checked."""
+    equals that of its approach lane. Returns the numbers of arms checked and of those with
+    several approach lanes (where the innermost/outermost rules say something)."""
     by = _by_id(segs)
-    n_checked = 0
+    n_checked = n_multi = 0
     for group in _approach_groups(segs):
         moves = [[by[q] for q in s.successors if by[q].is_intersection] for s in group]
         for s, ms in zip(group, moves, strict=True):
@@ -239,10 +240,11 @@ def _check_turn_lanes(segs: list[LaneSegment]) -> int:
         if not any(TurnDirection.NONE in t for t in turns):
             continue
         n_checked += 1
+        n_multi += len(group) > 1
         assert all(TurnDirection.NONE in t for t in turns)
         assert all(TurnDirection.LEFT not in t for t in turns[1:])
         assert all(TurnDirection.RIGHT not in t for t in turns[:-1])
-    return n_checked
+    return n_checked, n_multi
 
 
 def test_format_and_ids(maps: Maps) -> None:
@@ -272,16 +274,24 @@ def test_neighbours_same_direction_mutual_and_offset(maps: Maps) -> None:
 
 def test_turn_lanes_and_traffic_control(maps: Maps) -> None:
     for segs in maps.values():
-        assert _check_turn_lanes(segs) >= 5
+        arms, multi = _check_turn_lanes(segs)
+        assert arms >= 5 and multi >= 1
 
 
 @pytest.mark.parametrize("seed", range(1, 7))
 def test_invariants_hold_for_other_seeds(seed: int) -> None:
+    multi_lane = 0
     for city in City:
         segs = generate_city(city, road_profile("tiny"), np.random.default_rng(seed))
         for check in (_check_format, _check_links, _check_connectors, _check_turn_labels,
-                      _check_neighbours, _check_turn_lanes):
+                      _check_neighbours):
             check(segs)
+        # The turn rules must have been applied, not passed vacuously: every tiny city of seeds
+        # 1–6 has at least 4 arms with a straight exit (seed 6 MIA: 4, all single-lane) ...
+        arms, multi = _check_turn_lanes(segs)
+        assert arms >= 4, (city, arms)
+        multi_lane += multi
+    assert multi_lane >= 4  # ... and both cities together several multi-lane ones (fewest: 8)
 
 
 def test_city_map_resolves_everything(maps: Maps) -> None:

@@ -7,7 +7,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from synth_test_maps import LANE_WIDTH, four_way_intersection, straight_road
 
 from ssl_lanes.pipeline.constants import AV_TRACK_ID, OBS_STEPS, TOTAL_STEPS
 from ssl_lanes.pipeline.synth.traffic import (
@@ -16,6 +15,7 @@ from ssl_lanes.pipeline.synth.traffic import (
     traffic_profile,
 )
 from ssl_lanes.pipeline.types import City, CityMap, Maneuver, ObjectType, TurnDirection
+from ssl_lanes.testing import LANE_WIDTH, four_way_intersection, straight_road
 
 LONGITUDINAL = (Maneuver.MAINTAIN_SPEED, Maneuver.ACCELERATE, Maneuver.DECELERATE)
 N_FORCED = 60

@@ -21,7 +21,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
-import scipy.sparse as sp
 import torch
 from torch import Tensor
 
@@ -229,77 +228,3 @@ def collate(scenes: list[dict[str, np.ndarray]], num_scales: int = 6) -> SceneBa
         theta=_per_scene(scenes, "theta", np.float64),
         city=[str(s["city"]) for s in scenes] if _present(scenes, "city") else None,
     )
-
-
-def random_scene(rng: np.random.Generator, num_lanes: int = 8, num_actors: int = 4,
-                 nodes_per_lane: int = 9, num_scales: int = 6, extent: float = 100.0,
-                 with_future: bool = True) -> dict[str, np.ndarray]:
-    """A random scene in the `collate` layout, for tests and benchmarks (not a realistic map).
-
-    Lanes are gently curved chains of `nodes_per_lane` segments placed uniformly in the square
-    ±`extent`; each lane has 0–2 random successor lanes; pre/suc are dilated to hop counts
-    1, 2, 4, … like the real shards; about 40 % of the nodes get a left and a right neighbour.
-    Actors start near random lane nodes (anywhere if there is none) with contiguous histories
-    and futures of random length.
-    """
-    k = nodes_per_lane
-    start = rng.uniform(-extent, extent, (num_lanes, 1, 2))
-    heading = rng.uniform(-np.pi, np.pi, (num_lanes, 1)) + np.cumsum(
-        rng.normal(0.0, 0.05, (num_lanes, k)), axis=1)
-    step = rng.uniform(1.5, 3.5, (num_lanes, 1, 1)) * np.stack([np.cos(heading),
-                                                                 np.sin(heading)], -1)
-    points = np.concatenate([start, start + np.cumsum(step, axis=1)], axis=1)
-    n = num_lanes * k
-    node_ctrs = ((points[:, 1:] + points[:, :-1]) / 2).reshape(n, 2)
-    node_feats = step.reshape(n, 2)
-
-    first = np.arange(num_lanes) * k
-    within = np.arange(n).reshape(num_lanes, k)
-    src = [within[:, 1:].ravel()]  # suc: u = node, v = next node (u receives from v)
-    dst = [within[:, :-1].ravel()]
-    num_suc = rng.choice(3, num_lanes, p=[0.15, 0.65, 0.2]) * (num_lanes > 1)
-    lane = np.repeat(np.arange(num_lanes), num_suc)
-    nxt = (lane + rng.integers(1, max(num_lanes, 2), lane.shape[0])) % max(num_lanes, 1)
-    dst.append(first[lane] + k - 1)
-    src.append(first[nxt])
-    a = sp.csr_matrix((np.ones(sum(x.size for x in src)), (np.concatenate(dst),
-                                                           np.concatenate(src))), shape=(n, n))
-    a.data[:] = 1.0
-    scene: dict[str, np.ndarray] = {}
-    for s in range(num_scales):
-        coo = a.tocoo()
-        suc = np.stack([coo.row, coo.col], 1).astype(np.int32)
-        scene[f"suc_{s}"] = suc
-        scene[f"pre_{s}"] = suc[:, ::-1].copy()
-        a = a @ a
-        a.data[:] = 1.0
-    for side in ("left", "right"):
-        u = np.flatnonzero(rng.random(n) < 0.4)
-        scene[side] = np.stack([u, rng.integers(0, max(n, 1), u.size)], 1).astype(np.int32)
-
-    hist = rng.integers(1, 21, num_actors)
-    feats = np.zeros((num_actors, 20, 3), np.float32)
-    steps = np.arange(20)
-    valid = steps >= 20 - hist[:, None]
-    vel = rng.normal([1.0, 0.0], 0.5, (num_actors, 1, 2))
-    feats[..., :2] = (vel + rng.normal(0.0, 0.1, (num_actors, 20, 2))) * valid[..., None]
-    feats[np.arange(num_actors), 20 - hist, :2] = 0.0
-    feats[..., 2] = valid
-    near = (node_ctrs[rng.integers(0, n, num_actors)] if n
-            else rng.uniform(-extent, extent, (num_actors, 2)))
-    ctrs = near + rng.normal(0.0, 1.0, (num_actors, 2))
-    scene.update(
-        feats=feats,
-        ctrs=ctrs.astype(np.float32),
-        node_ctrs=node_ctrs.astype(np.float32),
-        node_feats=node_feats.astype(np.float32),
-        turn=np.eye(3, 2, dtype=np.float32)[rng.integers(0, 3, n)],
-        control=rng.random(n) < 0.2,
-        intersect=rng.random(n) < 0.2,
-        lane_idcs=np.repeat(np.arange(num_lanes), k),
-    )
-    if with_future:
-        fut = ctrs[:, None, :] + np.cumsum(vel + rng.normal(0.0, 0.2, (num_actors, 30, 2)), 1)
-        scene["future"] = fut.astype(np.float32)
-        scene["future_valid"] = np.arange(30) < rng.integers(1, 31, num_actors)[:, None]
-    return scene
