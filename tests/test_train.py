@@ -94,13 +94,13 @@ def test_killed_training_resumes_from_last_checkpoint(shards: Path, tmp_path: Pa
     ckpt = tmp_path / "run/checkpoints/last.pt"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
-        if ckpt.exists() and torch.load(ckpt, weights_only=False)["step"] >= 4:
+        if ckpt.exists() and torch.load(ckpt, weights_only=True)["step"] >= 4:
             break
         time.sleep(0.1)
     assert proc.poll() is None, "training ended before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    step = torch.load(ckpt, weights_only=False)["step"]
+    step = torch.load(ckpt, weights_only=True)["step"]
     res = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     summary = json.loads(res.stdout.split("train: ", 1)[1])

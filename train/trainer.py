@@ -1,15 +1,27 @@
 """The `train` stage: SSL-Lanes baseline + one pretext task, from the shards.
 
-Short enough to hold in your head (nanoGPT-style): build data, model and pretext head; loop
-over batches with Adam and SPEC §6's step schedule; checkpoint; export the inference model.
+Read `run_training` top to bottom: `_setup` builds data, model, pretext head and optimiser;
+`_resume` continues from the checkpoint when it belongs to this run; each iteration is one
+`_train_step` (Adam with the step schedule of docs/method.md, "Training") followed by three
+independent cadence blocks — train metrics every `log_every` steps, validation every `val_every`,
+a checkpoint every `checkpoint_every`, each also at the last step (0 = only there); `_finish`
+exports the inference model.
 
 - Distributed: launched by `torchrun`, it reads RANK / WORLD_SIZE / LOCAL_RANK from the
   environment (gloo on CPU, NCCL on CUDA). Gradients are averaged over processes after each
   backward, so every process holds the same weights; the global batch is batch_size × world.
 - Resume: `<out>/checkpoints/last.pt` holds model (with pretext head), optimiser, step, epoch
-  position and RNG states. A run whose configuration and data fingerprint match it continues
-  from there; anything else starts over.
+  position and RNG states — tensors, numbers, strings, lists and dicts only, loaded with
+  `weights_only=True`, so a planted file cannot run code. A run whose fingerprint (configuration +
+  content of the train shards and labels) matches continues from there; any other, or an
+  unreadable file (one warning line), starts over.
+- Debris: temp files of saves killed mid-write (`.last.pt.*.tmp`, `.model.pt.*.tmp`) are removed
+  at start.
+- A NaN/inf loss on any process stops every process with `TrainingDiverged` naming the step, before
+  the optimiser applies it (the last checkpoint stays the last finite state).
 - Logging: DVCLive on rank 0, into `results/train` (never touching dvc.yaml), and a tqdm bar.
+  Training-time validation is noise-free (the `evaluate` section's noise is for the evaluate
+  stage).
 """
 
 from __future__ import annotations
@@ -19,22 +31,28 @@ import hashlib
 import json
 import math
 import os
+import pickle
 import random
+import sys
 import time
-from contextlib import nullcontext
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from ssl_lanes.errors import DataError
-from ssl_lanes.files import atomic_write
+from ssl_lanes.errors import DataError, SSLLanesError
+from ssl_lanes.files import atomic_write, remove_debris
 from ssl_lanes.params import Params
 
 from ..pipeline.maneuvers import read_labels
+from ..pipeline.shards import shard_paths
 from ..pipeline.types import Maneuver
 from .batch import SceneBatch
 from .data import ShardDataset, make_loader
@@ -42,11 +60,17 @@ from .losses import prediction_loss
 from .metrics import forecast_metrics
 from .model import SSLLanesNet
 from .predict import export_model
-from .pretext import attach_pretext, build_pretext
+from .pretext import PretextTask, attach_pretext, build_pretext
 
 #: TrainParams fields that change only how fast training runs, not what it computes.
 _RUNTIME_FIELDS = {"num_workers", "log_every", "val_every", "threads", "checkpoint_every",
                    "device", "out"}
+CHECKPOINT_FORMAT = "ssl-lanes-checkpoint"
+CHECKPOINT_VERSION = 2
+
+
+class TrainingDiverged(SSLLanesError):
+    """The training loss became NaN or infinite."""
 
 
 @dataclass(frozen=True)
@@ -77,45 +101,85 @@ def pick_device(name: str, local_rank: int = 0) -> torch.device:
 
 
 def lr_at(step: int, total: int, params: Params) -> float:
-    """SPEC §6: lr, then lr_after from `lr_decay_at` of the way through training."""
+    """lr, then lr_after from `lr_decay_at` of the way through training (docs/method.md)."""
     t = params.train
     return t.lr if step < math.floor(t.lr_decay_at * total) else t.lr_after
 
 
+def _file_digest(path: Path) -> bytes:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.digest()
+
+
 def fingerprint(params: Params, shards: Path, labels: Path | None) -> str:
-    """Hash of everything that determines the trained weights: config and input files."""
+    """Hash of everything that determines the trained weights: the configuration (less the
+    runtime fields) and the bytes of the train shards under `shards/train` and, when given, the
+    train labels `labels/train.parquet`.
+
+    Full content, not names and sizes: a re-generated split with the same file sizes must not
+    resume a run trained on the old one. SHA-256 reads ~1.3 GB/s on one core, a few seconds for
+    the ~6 GB Argoverse train split — small next to any training run.
+    """
     train = {k: v for k, v in dataclasses.asdict(params.train).items() if k not in _RUNTIME_FIELDS}
     config = {"pretext": params.pretext, "model": dataclasses.asdict(params.model),
               "loss": dataclasses.asdict(params.loss), "train": train,
               "task": dataclasses.asdict(getattr(params, params.pretext))
               if params.pretext != "none" else None}
-    files = sorted(p for d in (shards, labels) if d is not None and d.exists()
-                   for p in d.rglob("*") if p.is_file())
+    files = [*shard_paths(Path(shards) / "train")]
+    if labels is not None and (Path(labels) / "train.parquet").is_file():
+        files.append(Path(labels) / "train.parquet")
     h = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
     for p in files:
-        h.update(f"{p.relative_to(p.parents[1])}:{p.stat().st_size}".encode())
+        h.update(f"{p.parent.name}/{p.name}:{p.stat().st_size}:".encode())
+        h.update(_file_digest(p))
     return h.hexdigest()[:16]
 
 
+# ---- RNG states as plain data (checkpoints load with weights_only=True) -------------------------
+
+
 def _rng_state() -> dict:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
-            "python": random.getstate(),
+    """Every RNG state as tensors and plain numbers (no numpy arrays, no tuples of Python ints)."""
+    _, keys, pos, has_gauss, cached = np.random.get_state(legacy=True)  # ("MT19937", ...)
+    version, internal, gauss_next = random.getstate()
+    return {"torch": torch.get_rng_state(),
+            "numpy": {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                      "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+            "python": {"version": int(version),
+                       "internal": torch.tensor(internal, dtype=torch.int64),
+                       "gauss_next": gauss_next},
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
 
 
 def _set_rng_state(state: dict) -> None:
+    n, p = state["numpy"], state["python"]
+    keys = n["keys"].numpy()
+    if keys.shape != (624,) or not (0 <= keys).all() or not (keys < 2**32).all():
+        raise ValueError(f"numpy RNG keys of shape {tuple(keys.shape)}, expected 624 uint32")
+    np.random.set_state(("MT19937", keys.astype(np.uint32), int(n["pos"]), int(n["has_gauss"]),
+                         float(n["cached_gaussian"])))
+    random.setstate((int(p["version"]), tuple(int(x) for x in p["internal"].tolist()),
+                     p["gauss_next"]))
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
     if state.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def _average_gradients(model: torch.nn.Module, world: int) -> None:
-    """All-reduce mean of every gradient (one flat buffer), missing grads counted as zero."""
+# ---- losses and gradients ----------------------------------------------------------------------
+
+
+def _average_gradients(model: torch.nn.Module, world: int, loss: torch.Tensor) -> float:
+    """All-reduce mean of every gradient (one flat buffer), missing grads counted as zero.
+
+    The local loss rides in the same buffer; returns its mean over processes, non-finite on every
+    process when it is on any (so all of them stop at the same step).
+    """
     params = [p for p in model.parameters() if p.requires_grad]
     flat = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
-                      for p in params])
+                      for p in params] + [loss.detach().float().reshape(1)])
     dist.all_reduce(flat)
     flat /= world
     offset = 0
@@ -123,6 +187,7 @@ def _average_gradients(model: torch.nn.Module, world: int) -> None:
         n = p.numel()
         p.grad = flat[offset:offset + n].view_as(p).clone()
         offset += n
+    return float(flat[-1])
 
 
 def _global_prediction_total(losses: dict[str, torch.Tensor], params: Params,
@@ -142,9 +207,10 @@ def _global_prediction_total(losses: dict[str, torch.Tensor], params: Params,
             + lc.terminal_weight * losses["terminal"] * scale[2])
 
 
-def train_step_losses(model: SSLLanesNet, task, batch: SceneBatch, params: Params,
-                      generator: torch.Generator, world: int = 1) -> dict[str, torch.Tensor]:
-    """Prediction loss + weighted pretext loss of one batch (SPEC §5).
+def train_step_losses(model: SSLLanesNet, task: PretextTask | None, batch: SceneBatch,
+                      params: Params, generator: torch.Generator,
+                      world: int = 1) -> dict[str, torch.Tensor]:
+    """Prediction loss + weighted pretext loss of one batch (docs/method.md, "Total loss").
 
     With several processes the prediction loss is normalised globally (exactly the one-process
     loss on the global batch); pretext losses keep their per-process normalisation.
@@ -180,6 +246,9 @@ def validate(model: SSLLanesNet, loader, device: torch.device) -> dict[str, floa
     return forecast_metrics(np.concatenate(preds), np.concatenate(probs), np.concatenate(gts))
 
 
+# ---- one run -----------------------------------------------------------------------------------
+
+
 @dataclass(frozen=True)
 class TrainSummary:
     steps: int
@@ -190,10 +259,45 @@ class TrainSummary:
     model_path: str
 
 
-def run_training(params: Params, shards_dir: str | Path, labels_dir: str | Path | None,
-                 results_dir: str | Path = "results/train", max_steps: int | None = None,
-                 progress: bool = True) -> TrainSummary:
-    """Train (or resume) and export `<train.out>/model.pt`. `max_steps` stops early (tests)."""
+@dataclass
+class Position:
+    """Where training stands: optimiser steps done, and the next batch of the epoch order."""
+
+    step: int = 0
+    epoch: int = 0
+    batch_in_epoch: int = 0
+
+
+@dataclass
+class _Run:
+    """Everything one training run holds; built by `_setup`, the model part by `_init_model`."""
+
+    params: Params
+    ddp: Dist
+    device: torch.device
+    shards_dir: Path
+    out: Path
+    key: str  # fingerprint
+    dataset: ShardDataset
+    loader: Any
+    val_loader: Any  # None off rank 0 or without a val split
+    total: int  # steps of the whole schedule
+    stop: int  # steps this call runs to (total, or fewer with max_steps)
+    class_counts: np.ndarray | None
+    autocast: Callable[[], AbstractContextManager]
+    model: SSLLanesNet | None = None
+    task: PretextTask | None = None
+    optimizer: torch.optim.Optimizer | None = None
+    generator: torch.Generator | None = None
+
+    @property
+    def ckpt_path(self) -> Path:
+        return self.out / "checkpoints" / "last.pt"
+
+
+def _setup(params: Params, shards_dir: Path, labels_dir: str | Path | None,
+           max_steps: int | None) -> _Run:
+    """Device, process group, debris removal, data, schedule length, model and optimiser."""
     t = params.train
     device = pick_device(t.device, int(os.environ.get("LOCAL_RANK", "0")))
     ddp = setup_distributed(device)
@@ -201,133 +305,269 @@ def run_training(params: Params, shards_dir: str | Path, labels_dir: str | Path 
         torch.cuda.set_device(device)
     if t.threads:
         torch.set_num_threads(t.threads)
-    shards_dir = Path(shards_dir)
-    labels = Path(labels_dir) if labels_dir is not None and params.pretext == "maneuver" else None
     out = Path(t.out)
-    ckpt_path = out / "checkpoints" / "last.pt"
-
-    torch.manual_seed(t.seed)
-    np.random.seed(t.seed)
-    random.seed(t.seed)
+    if ddp.main:
+        # Only rank 0 writes these files, one at a time and always before going on, so when a
+        # run starts none of its own writes is in flight: a temp left here is debris of a killed
+        # save. `remove_debris` still spares temps whose owner pid is alive (a second run wrongly
+        # sharing this folder), and nothing else is touched (checkpoints/ persists across runs).
+        remove_debris(out / "checkpoints" / "last.pt")
+        remove_debris(out / "model.pt")
+    labels = Path(labels_dir) if labels_dir is not None and params.pretext == "maneuver" else None
     label_table = read_labels(labels, "train") if labels is not None else None
     dataset = ShardDataset.for_training(shards_dir / "train", t, labels=label_table,
                                         rank=ddp.rank, world_size=ddp.world)
-    loader = make_loader(dataset, t.batch_size, t.num_workers)
     per_epoch = dataset.num_batches(t.batch_size, t.num_workers)
     if per_epoch == 0:
         raise DataError(shards_dir / "train", "no training scenes (check train.fraction)")
     total = t.steps if t.epochs <= 0 else max(1, math.ceil(t.epochs * per_epoch))
-
-    model = SSLLanesNet(params.model).to(device)
+    val_loader = None
+    if ddp.main and (shards_dir / "val").exists():
+        # every val scene once, shard order, never noise (that is the evaluate stage's option)
+        val_set = ShardDataset(shards_dir / "val", shuffle=False, rank=0, world_size=1)
+        val_loader = make_loader(val_set, t.batch_size, 0)
     class_counts = None
     if label_table is not None:
         codes = label_table.column("maneuver").to_numpy()
         class_counts = np.bincount(codes[codes >= 0], minlength=len(Maneuver))
-    task = build_pretext(params.pretext, params, params.model, class_counts=class_counts)
+    use_amp = t.amp and device.type == "cuda"
+    run = _Run(params=params, ddp=ddp, device=device, shards_dir=shards_dir, out=out,
+               key=fingerprint(params, shards_dir, labels), dataset=dataset,
+               loader=make_loader(dataset, t.batch_size, t.num_workers), val_loader=val_loader,
+               total=total, stop=min(total, max_steps) if max_steps is not None else total,
+               class_counts=class_counts,
+               autocast=(lambda: torch.autocast(device.type, dtype=torch.bfloat16)) if use_amp
+               else nullcontext)
+    _init_model(run)
+    return run
+
+
+def _init_model(run: _Run) -> None:
+    """Seed every RNG, then build model, pretext head, optimiser and mask generator: the state of
+    step 0, the same however often it is called."""
+    t = run.params.train
+    torch.manual_seed(t.seed)
+    np.random.seed(t.seed)
+    random.seed(t.seed)
+    model = SSLLanesNet(run.params.model).to(run.device)
+    task = build_pretext(run.params.pretext, run.params, run.params.model,
+                         class_counts=run.class_counts)
     attach_pretext(model, task)
-    model.to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=t.lr)
-    generator = torch.Generator(device=device).manual_seed(t.seed + 7919 * ddp.rank)
+    run.model, run.task = model.to(run.device), task
+    run.optimizer = torch.optim.Adam(model.parameters(), lr=t.lr)
+    run.generator = torch.Generator(device=run.device).manual_seed(t.seed + 7919 * run.ddp.rank)
 
-    step, epoch, batch_in_epoch, resumed_from = 0, 0, 0, 0
-    key = fingerprint(params, shards_dir, labels)
-    if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if ckpt.get("fingerprint") == key:
-            model.load_state_dict(ckpt["model"])
-            optimizer.load_state_dict(ckpt["optimizer"])
-            step, epoch, batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
-            generator.set_state(ckpt["generator"])
-            _set_rng_state(ckpt["rng"])
-            resumed_from = step
 
-    live = None
-    if ddp.main:
-        from dvclive import Live
+class _Unusable(Exception):
+    """The checkpoint file cannot be resumed from (the message says why)."""
 
-        live = Live(dir=str(results_dir), resume=resumed_from > 0, save_dvc_exp=False,
-                    dvcyaml=None, report=None)
-        live.log_params({"pretext": params.pretext, "steps": total, "world_size": ddp.world,
-                         "global_batch": t.batch_size * ddp.world})
-    stop = min(total, max_steps) if max_steps is not None else total
-    bar = tqdm(total=stop, initial=step, desc=f"train [{params.pretext}]", unit="step",
-               disable=not (progress and ddp.main))
-    autocast = (torch.autocast(device.type, dtype=torch.bfloat16) if t.amp and
-                device.type == "cuda" else nullcontext())
 
-    def save_checkpoint() -> None:
-        if ddp.main:
-            state = {"fingerprint": key, "model": model.state_dict(),
-                     "optimizer": optimizer.state_dict(), "step": step, "epoch": epoch,
-                     "batch_in_epoch": batch_in_epoch, "generator": generator.get_state(),
-                     "rng": _rng_state()}
-            atomic_write(ckpt_path, lambda f: torch.save(state, f))
+def _say(run: _Run, message: str) -> None:
+    if run.ddp.main:
+        print(f"train: {message}", file=sys.stderr, flush=True)
 
-    val_loader = None
-    if ddp.main and (shards_dir / "val").exists():
-        val_set = ShardDataset.for_evaluation(shards_dir / "val", params.evaluate,
-                                              rank=0, world_size=1)
-        val_loader = make_loader(val_set, t.batch_size, 0)
 
-    start, scenes, last_loss = time.perf_counter(), 0, float("nan")
-    model.train()
-    while step < stop:
-        dataset.set_epoch(epoch)
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text if len(text) <= 160 else text[:157] + "..."
+
+
+def _load_checkpoint(path: Path) -> dict:
+    """`path` as checkpoint data, never running code from it; `_Unusable` when it is not one."""
+    if path.stat().st_size == 0:
+        raise _Unusable("empty file")
+    try:
+        with warnings.catch_warnings():  # torch's notes on odd files; the problem is said below
+            warnings.simplefilter("ignore")
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise _Unusable("holds pickled objects other than tensors and plain data "
+                        "(refused, nothing of it was run)") from None
+    # torch.load raises whatever its zip/pickle readers raise on a damaged file (RuntimeError,
+    # EOFError, UnicodeDecodeError, ...); all of them mean the same thing here.
+    except Exception as exc:
+        raise _Unusable(f"truncated or corrupt ({type(exc).__name__}: {_one_line(exc)})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise _Unusable(f"not a {CHECKPOINT_FORMAT} file (a {type(ckpt).__name__})")
+    if ckpt.get("version") != CHECKPOINT_VERSION:
+        raise _Unusable(f"checkpoint version {ckpt.get('version')!r}, this code reads "
+                        f"{CHECKPOINT_VERSION}")
+    return ckpt
+
+
+def _restore(run: _Run, ckpt: dict) -> Position:
+    """Load `ckpt`'s state into the run; `_Unusable` (with the run half-loaded) if it does not
+    fit."""
+    try:
+        pos = Position(ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"])
+        if not all(type(v) is int and v >= 0 for v in dataclasses.astuple(pos)):
+            raise ValueError(f"step/epoch/batch_in_epoch must be integers >= 0, got {pos}")
+        run.model.load_state_dict(ckpt["model"])
+        run.optimizer.load_state_dict(ckpt["optimizer"])
+        run.generator.set_state(ckpt["generator"])
+        _set_rng_state(ckpt["rng"])
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError, AttributeError) as exc:
+        raise _Unusable(f"does not fit this run ({type(exc).__name__}: {_one_line(exc)})"
+                        ) from None
+    return pos
+
+
+def _resume(run: _Run) -> Position:
+    """The position `last.pt` holds when it belongs to this run (state loaded), else step 0."""
+    path = run.ckpt_path
+    if not path.exists():
+        return Position()
+    try:
+        ckpt = _load_checkpoint(path)
+        if ckpt.get("fingerprint") != run.key:
+            _say(run, f"{path} belongs to another configuration or data; training from step 0")
+            return Position()
+        return _restore(run, ckpt)
+    except _Unusable as exc:
+        _say(run, f"warning: {path}: {exc}; starting over from step 0")
+        _init_model(run)  # whatever _restore loaded before failing is discarded
+        return Position()
+
+
+def _save_checkpoint(run: _Run, pos: Position) -> None:
+    if run.ddp.main:
+        state = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+                 "fingerprint": run.key, "model": run.model.state_dict(),
+                 "optimizer": run.optimizer.state_dict(), "step": pos.step, "epoch": pos.epoch,
+                 "batch_in_epoch": pos.batch_in_epoch, "generator": run.generator.get_state(),
+                 "rng": _rng_state()}
+        atomic_write(run.ckpt_path, lambda f: torch.save(state, f))
+
+
+def _batches(run: _Run, pos: Position) -> Iterator[SceneBatch]:
+    """Batches from `pos` on, epoch after epoch, skipping those a resumed run already took;
+    `pos.epoch` / `pos.batch_in_epoch` always point just past the batch last yielded."""
+    t = run.params.train
+    while True:
+        run.dataset.set_epoch(pos.epoch)
         seen = 0
-        for i, batch in enumerate(loader):
+        for i, batch in enumerate(run.loader):
             seen += 1
-            if i < batch_in_epoch:  # resuming inside an epoch: skip what was already seen
-                continue
-            batch = batch.to(device)
-            lr = lr_at(step, total, params)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            with autocast:
-                losses = train_step_losses(model, task, batch, params, generator, ddp.world)
-            optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            if ddp.world > 1:
-                _average_gradients(model, ddp.world)
-            optimizer.step()
-            step, batch_in_epoch = step + 1, i + 1
-            scenes += batch.num_scenes * ddp.world
+            if i >= pos.batch_in_epoch:
+                pos.batch_in_epoch = i + 1
+                yield batch
+        if seen == 0:
+            raise DataError(run.shards_dir / "train", f"no batch of {t.batch_size} scenes per "
+                            "process: lower train.batch_size or add data")
+        pos.epoch, pos.batch_in_epoch = pos.epoch + 1, 0
+
+
+def _train_step(run: _Run, batch: SceneBatch, step: int) -> tuple[dict[str, torch.Tensor], float]:
+    """One optimiser step at schedule position `step` (steps done so far): (losses, lr).
+
+    Raises `TrainingDiverged` before the update when the loss is not finite on any process.
+    """
+    lr = lr_at(step, run.total, run.params)
+    for group in run.optimizer.param_groups:
+        group["lr"] = lr
+    with run.autocast():
+        losses = train_step_losses(run.model, run.task, batch, run.params, run.generator,
+                                   run.ddp.world)
+    run.optimizer.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    if run.ddp.world > 1:
+        loss = _average_gradients(run.model, run.ddp.world, losses["loss"])
+    else:
+        loss = float(losses["loss"].detach())
+    if not math.isfinite(loss):
+        parts = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in losses.items()
+                          if torch.is_tensor(v) and v.numel() == 1 and v.is_floating_point())
+        what = ("training loss" if run.ddp.world == 1 else
+                f"training loss (mean of {run.ddp.world} processes)")
+        raise TrainingDiverged(f"{what} is {loss} at step {step + 1} (this process: {parts}): "
+                               f"look for non-finite values in {run.shards_dir / 'train'} or "
+                               "lower train.lr")
+    run.optimizer.step()
+    return losses, lr
+
+
+def _due(step: int, every: int, stop: int) -> bool:
+    """Whether a block with cadence `every` (0 = only at the end) runs after step `step`."""
+    return step == stop or (every > 0 and step % every == 0)
+
+
+def _train_metrics(losses: dict[str, torch.Tensor], lr: float, rate: float) -> dict[str, float]:
+    metrics = {f"train/{name}": float(value.detach()) for name, value in losses.items()
+               if torch.is_tensor(value) and value.numel() == 1 and value.is_floating_point()}
+    return {**metrics, "train/lr": lr, "train/scenes_per_s": rate}
+
+
+def _open_live(run: _Run, results_dir: str | Path, resumed: bool):
+    """DVCLive on rank 0 (None elsewhere), appending to its files when the run resumed."""
+    if not run.ddp.main:
+        return None
+    from dvclive import Live
+
+    t = run.params.train
+    live = Live(dir=str(results_dir), resume=resumed, save_dvc_exp=False, dvcyaml=None,
+                report=None)
+    live.log_params({"pretext": run.params.pretext, "steps": run.total,
+                     "world_size": run.ddp.world, "global_batch": t.batch_size * run.ddp.world})
+    return live
+
+
+def _finish(run: _Run, pos: Position, live, seconds: float) -> Path:
+    """Exported inference model, DVCLive summary; waits for every process. (The last step's
+    checkpoint was written by the loop's cadence block.)"""
+    model_path = run.out / "model.pt"
+    if run.ddp.main:
+        export_model(run.model, model_path)
+        live.summary["train/steps"] = pos.step
+        live.summary["train/seconds"] = round(seconds, 2)
+        live.end()
+    if run.ddp.world > 1:
+        dist.barrier()
+    return model_path
+
+
+def run_training(params: Params, shards_dir: str | Path, labels_dir: str | Path | None,
+                 results_dir: str | Path = "results/train", max_steps: int | None = None,
+                 progress: bool = True) -> TrainSummary:
+    """Train (or resume) and export `<train.out>/model.pt`. `max_steps` stops early (tests)."""
+    t = params.train
+    run = _setup(params, Path(shards_dir), labels_dir, max_steps)
+    pos = _resume(run)
+    resumed_from = pos.step
+    live = _open_live(run, results_dir, resumed=resumed_from > 0)
+    bar = tqdm(total=run.stop, initial=pos.step, desc=f"train [{params.pretext}]", unit="step",
+               disable=not (progress and run.ddp.main))
+    batches = _batches(run, pos)
+    start, scenes, last_loss = time.perf_counter(), 0, float("nan")
+    run.model.train()
+    try:
+        while pos.step < run.stop:
+            batch = next(batches).to(run.device)
+            losses, lr = _train_step(run, batch, pos.step)
+            pos.step += 1
+            scenes += batch.num_scenes * run.ddp.world
             last_loss = float(losses["loss"].detach())
             rate = scenes / (time.perf_counter() - start)
             bar.set_postfix(loss=f"{last_loss:.3f}", scenes_s=f"{rate:.1f}")
             bar.update()
-            if live is not None and (step % t.log_every == 0 or step == stop):
-                live.step = step
-                for name, value in losses.items():
-                    if torch.is_tensor(value) and value.numel() == 1 and value.is_floating_point():
-                        live.log_metric(f"train/{name}", float(value.detach()))
-                live.log_metric("train/lr", lr)
-                live.log_metric("train/scenes_per_s", rate)
-                if val_loader is not None and (step == stop or (t.val_every and
-                                                                step % t.val_every == 0)):
-                    for name, value in validate(model, val_loader, device).items():
-                        live.log_metric(f"val/{name}", value)
+
+            logged: dict[str, float] = {}
+            if live is not None and _due(pos.step, t.log_every, run.stop):
+                logged.update(_train_metrics(losses, lr, rate))
+            if run.val_loader is not None and _due(pos.step, t.val_every, run.stop):
+                logged.update({f"val/{k}": v for k, v in
+                               validate(run.model, run.val_loader, run.device).items()})
+            if logged:
+                live.step = pos.step
+                for name, value in logged.items():
+                    live.log_metric(name, value)
                 live.next_step()
-            if step % t.checkpoint_every == 0 or step == stop:
-                save_checkpoint()
-            if step >= stop:
-                break
-        else:
-            if seen == 0:
-                raise DataError(shards_dir / "train", f"no batch of {t.batch_size} scenes per "
-                                "process: lower train.batch_size or add data")
-            epoch, batch_in_epoch = epoch + 1, 0
-    bar.close()
-    save_checkpoint()
+            if _due(pos.step, t.checkpoint_every, run.stop):
+                _save_checkpoint(run, pos)
+    finally:
+        batches.close()
+        bar.close()
     seconds = time.perf_counter() - start
-    model_path = out / "model.pt"
-    if ddp.main:
-        export_model(model, model_path)
-        if live is not None:
-            live.summary["train/steps"] = step
-            live.summary["train/seconds"] = round(seconds, 2)
-            live.end()
-    if ddp.world > 1:
-        dist.barrier()
-    return TrainSummary(steps=step, resumed_from=resumed_from, seconds=round(seconds, 2),
+    model_path = _finish(run, pos, live, seconds)
+    return TrainSummary(steps=pos.step, resumed_from=resumed_from, seconds=round(seconds, 2),
                         scenes_per_s=round(scenes / max(seconds, 1e-9), 2),
                         final_loss=last_loss, model_path=str(model_path))
