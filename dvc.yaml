@@ -14,18 +14,12 @@ stages:
       - ssl_lanes/files.py
       - ssl_lanes/params.py
       - pipeline/__init__.py
+      - pipeline/arrays.py
       - pipeline/constants.py
       - pipeline/types.py
       - pipeline/argoverse/__init__.py
       - pipeline/argoverse/forecasting.py
       - pipeline/argoverse/map_files.py
-      - pipeline/preprocess/__init__.py
-      - pipeline/preprocess/arrays.py
-      - pipeline/preprocess/config.py
-      - pipeline/preprocess/d2i.py
-      - pipeline/preprocess/lane_graph.py
-      - pipeline/preprocess/record.py
-      - pipeline/preprocess/scene.py
       - pipeline/synth
     params:
       - synth
@@ -44,6 +38,7 @@ stages:
         - ssl_lanes/files.py
         - ssl_lanes/params.py
         - pipeline/__init__.py
+        - pipeline/arrays.py
         - pipeline/constants.py
         - pipeline/types.py
         - pipeline/argoverse
@@ -82,13 +77,6 @@ stages:
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py
-      - pipeline/preprocess/__init__.py
-      - pipeline/preprocess/arrays.py
-      - pipeline/preprocess/config.py
-      - pipeline/preprocess/d2i.py
-      - pipeline/preprocess/lane_graph.py
-      - pipeline/preprocess/record.py
-      - pipeline/preprocess/scene.py
       - pipeline/maneuvers.py
       - pipeline/shards.py
     params:
@@ -116,13 +104,6 @@ stages:
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py
-      - pipeline/preprocess/__init__.py
-      - pipeline/preprocess/arrays.py
-      - pipeline/preprocess/config.py
-      - pipeline/preprocess/d2i.py
-      - pipeline/preprocess/lane_graph.py
-      - pipeline/preprocess/record.py
-      - pipeline/preprocess/scene.py
       - pipeline/maneuvers.py
       - pipeline/shards.py
       # train/ except evaluate.py and figure.py (the evaluate stage's)
@@ -174,13 +155,6 @@ stages:
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py
-      - pipeline/preprocess/__init__.py
-      - pipeline/preprocess/arrays.py
-      - pipeline/preprocess/config.py
-      - pipeline/preprocess/d2i.py
-      - pipeline/preprocess/lane_graph.py
-      - pipeline/preprocess/record.py
-      - pipeline/preprocess/scene.py
       - pipeline/maneuvers.py
       - pipeline/shards.py
       - train

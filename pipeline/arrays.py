@@ -1,4 +1,5 @@
-"""Small vectorised helpers shared by the preprocessing modules."""
+"""Small vectorised numpy helpers shared by the synthetic generator and preprocessing (they sit
+below both, so neither imports the other)."""
 
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ byte-identical files for the same package versions.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,8 +24,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ssl_lanes.errors import DataError
-
-from .preprocess.record import SceneRecord
 
 SCHEMA_VERSION = "1"
 NUM_SCALES = 6  # stored dilation scales; PreprocessConfig.num_scales must match
@@ -90,24 +88,6 @@ _ENCODING = {f"{c.name}.list.element": "BYTE_STREAM_SPLIT" if pa.types.is_floati
              or pa.types.is_integer(c.value_type)}
 
 
-def record_arrays(rec: SceneRecord) -> dict[str, np.ndarray | None]:
-    """The arrays of one scene, keyed by column name (shapes as documented in ARRAY_COLUMNS)."""
-    a, g = rec.actors, rec.graph
-    if len(g.pre) != NUM_SCALES:
-        raise ValueError(f"shards store {NUM_SCALES} dilation scales, record has {len(g.pre)}")
-    out: dict[str, np.ndarray | None] = {
-        "object_types": a.object_types, "feats": a.feats, "ctrs": a.ctrs,
-        "future": a.future, "future_valid": a.future_valid,
-        "lane_ids": g.lane_ids, "node_ctrs": g.ctrs, "node_feats": g.feats, "turn": g.turn,
-        "control": g.control, "intersect": g.intersect, "lane_idcs": g.lane_idcs, "d2i": rec.d2i,
-        "pre_pairs": g.pre_pairs, "suc_pairs": g.suc_pairs,
-        "left_pairs": g.left_pairs, "right_pairs": g.right_pairs, "left": g.left, "right": g.right,
-    }
-    for s in range(NUM_SCALES):
-        out[f"pre_{s}"], out[f"suc_{s}"] = g.pre[s], g.suc[s]
-    return out
-
-
 def _list_array(chunks: Sequence[np.ndarray | None], value_type: pa.DataType,
                 planar: bool = False) -> pa.Array:
     """A list<value_type> array from per-scene arrays (flattened), None → null."""
@@ -126,19 +106,28 @@ def _list_array(chunks: Sequence[np.ndarray | None], value_type: pa.DataType,
                                     mask=mask)
 
 
-def records_table(records: Sequence[SceneRecord], track_ids: Sequence[Sequence[str]]) -> pa.Table:
-    """One Arrow table (a row group) from preprocessed scenes and their kept actors' TRACK_IDs."""
-    arrays = [record_arrays(r) for r in records]
+def scenes_table(scalars: Mapping[str, Sequence], arrays: Sequence[Mapping[str, object]]
+                 ) -> pa.Table:
+    """One Arrow table (a row group) of scenes given as columns.
+
+    `scalars` maps each of `SCALAR_FIELDS` (seq_id, city, orig, theta) to one value per scene;
+    `arrays[i]` maps every `ARRAY_COLUMNS` name to scene i's array in the documented shape
+    (`track_ids`: a sequence of str; `future` / `future_valid`: None on the test split).
+    """
+    n = len(arrays)
+    if any(len(scalars[f.name]) != n for f in SCALAR_FIELDS):
+        raise ValueError("scenes_table: every scalar column needs one value per scene")
     cols: list[pa.Array] = [
-        pa.array([r.seq_id for r in records], pa.int64()),
-        pa.array([r.city.value for r in records], pa.string()),
+        pa.array(scalars["seq_id"], pa.int64()),
+        pa.array(scalars["city"], pa.string()),
         pa.FixedSizeListArray.from_arrays(
-            pa.array(np.concatenate([r.orig for r in records]), pa.float64()), 2),
-        pa.array([r.theta for r in records], pa.float64()),
+            pa.array(np.concatenate([np.asarray(o, np.float64) for o in scalars["orig"]])
+                     if n else np.zeros(0), pa.float64()), 2),
+        pa.array(scalars["theta"], pa.float64()),
     ]
     for c in ARRAY_COLUMNS:
         if c.name == "track_ids":
-            cols.append(pa.array([list(t) for t in track_ids], pa.list_(pa.string())))
+            cols.append(pa.array([list(a["track_ids"]) for a in arrays], pa.list_(pa.string())))
         else:
             cols.append(_list_array([a[c.name] for a in arrays], c.value_type, c.planar))
     return pa.Table.from_arrays(cols, schema=SCHEMA)

@@ -968,7 +968,7 @@ def repo_yaml() -> tuple[dict, dict]:
 def test_a_dropped_code_dep_is_reported(repo_yaml: tuple[dict, dict]) -> None:
     dvc_yaml, params = copy.deepcopy(repo_yaml[0]), repo_yaml[1]
     deps = dvc_yaml["stages"]["maneuvers"]["deps"]
-    dropped = next(d for d in deps if isinstance(d, str) and d.startswith("pipeline/preprocess"))
+    dropped = "pipeline/shards.py"
     deps.remove(dropped)
     problems = check(REPO, dvc_yaml, params)
     assert problems and all(p.startswith(f"maneuvers: code dep missing: {dropped}")

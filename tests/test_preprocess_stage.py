@@ -21,9 +21,9 @@ from ssl_lanes.errors import DataError
 from ssl_lanes.params import PreprocessParams
 from ssl_lanes.pipeline.argoverse.dataset import ArgoverseDataset
 from ssl_lanes.pipeline.preprocess.config import PreprocessConfig
-from ssl_lanes.pipeline.preprocess.record import preprocess_scene
+from ssl_lanes.pipeline.preprocess.record import preprocess_scene, record_arrays
 from ssl_lanes.pipeline.preprocess.stage import preprocess_split
-from ssl_lanes.pipeline.shards import iter_scenes, record_arrays, shard_paths
+from ssl_lanes.pipeline.shards import iter_scenes, shard_paths
 from ssl_lanes.pipeline.synth.dataset import generate_dataset
 
 

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..arrays import concat_ranges, exclusive_cumsum, sorted_unique
 from ..types import CityMap, TurnDirection
-from .arrays import concat_ranges, exclusive_cumsum, sorted_unique
 from .config import PreprocessConfig
 from .scene import to_scene, to_world
 

@@ -33,10 +33,10 @@ from ssl_lanes.params import PreprocessParams
 from ..argoverse.dataset import ArgoverseDataset
 from ..argoverse.forecasting import iter_raw, parse_forecasting_batch
 from ..constants import SPLIT_STEPS
-from ..shards import ShardWriter, records_table
+from ..shards import ShardWriter
 from ..types import Split
 from .config import PreprocessConfig
-from .record import preprocess_scene
+from .record import preprocess_scene, records_table
 
 REPORT_FILE = "report.json"
 PHASES = ("parse", "compute", "write")

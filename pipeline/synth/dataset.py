@@ -28,8 +28,8 @@ from ssl_lanes.files import atomic_folder
 
 from ..argoverse.forecasting import write_forecasting_csv
 from ..argoverse.map_files import write_map_files
+from ..arrays import concat_ranges
 from ..constants import MAP_DIR, OBS_STEPS, SPLIT_DIRS, SPLIT_STEPS, SPLITS
-from ..preprocess.arrays import concat_ranges
 from ..types import City, CityMap, Maneuver
 from .roads import generate_city, road_profile
 from .traffic import TrafficGenerator, traffic_profile

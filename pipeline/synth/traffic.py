@@ -42,6 +42,7 @@ from scipy.ndimage import correlate1d
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from ..arrays import concat_ranges
 from ..constants import AV_TRACK_ID, OBS_STEPS, SAMPLING_HZ, TOTAL_STEPS
 from ..types import CityMap, ForecastingSequence, Maneuver, ObjectType, TurnDirection
 
@@ -169,12 +170,6 @@ def _wobble(n: int, amplitude: float, rng: np.random.Generator) -> np.ndarray:
     phase = rng.uniform(0.0, 2 * np.pi, (n, 2))
     wave = np.sin(omega[:, :, None] * TIMES + phase[:, :, None])
     return amp * (mix * wave[:, 0] + (1 - mix) * wave[:, 1])
-
-
-def _concat_ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Concatenation of arange(s, s + c) for each (s, c)."""
-    ends = np.cumsum(counts)
-    return np.arange(ends[-1] if len(ends) else 0) - np.repeat(ends - counts - starts, counts)
 
 
 @dataclass(frozen=True)
@@ -325,7 +320,7 @@ class TrafficGenerator:
         ok = self._len > 0.5
         cnt = np.where(ok, np.maximum(1, np.floor(self._len / _SPAWN_SPACING)), 0).astype(np.int64)
         self._sp_lane = np.repeat(np.arange(n_lanes), cnt)
-        k = _concat_ranges(np.zeros(n_lanes, dtype=np.int64), cnt)
+        k = concat_ranges(np.zeros(n_lanes, dtype=np.int64), cnt)
         self._sp_s = (k + 0.5) * self._len[self._sp_lane] / cnt[self._sp_lane]
         lanes_path = _Paths(self._pts, pt_s, pt_s + lane_of * _KEY, off)
         self._sp_xy, _ = lanes_path.at(self._sp_lane, self._sp_s)
@@ -407,7 +402,7 @@ class TrafficGenerator:
         keys = (ix * self._grid_ny + iy).ravel()
         a = np.searchsorted(self._grid_key, keys, side="left")
         b = np.searchsorted(self._grid_key, keys, side="right")
-        idx = self._grid_order[_concat_ranges(a, b - a)]
+        idx = self._grid_order[concat_ranges(a, b - a)]
         d = np.linalg.norm(self._sp_xy[idx] - c, axis=1)
         return idx[d <= r], d[d <= r]
 
@@ -459,7 +454,7 @@ class TrafficGenerator:
         owner_k, k = np.nonzero(valid)
         rows = routes[owner_k, k]
         cnt = self._npts[rows]
-        xy = self._pts[_concat_ranges(self._pt_off[rows], cnt)]
+        xy = self._pts[concat_ranges(self._pt_off[rows], cnt)]
         owner = np.repeat(owner_k, cnt)
         keep = np.ones(len(xy), dtype=bool)
         keep[1:] = (owner[1:] != owner[:-1]) | (np.abs(xy[1:] - xy[:-1]).max(axis=1) > 1e-6)
