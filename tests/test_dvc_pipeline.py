@@ -1,5 +1,9 @@
 """The DVC pipeline as a user runs it: repro on the tiny profile, byte-identical re-runs,
-sharing through a local remote, and params that must not re-run preprocessing."""
+sharing through a local remote, params that must not re-run preprocessing, and code changes that
+must re-run exactly the stages running that code.
+
+Every test that changes a project works on its own copy of the reproduced one.
+"""
 
 from __future__ import annotations
 
@@ -14,8 +18,17 @@ from pathlib import Path
 import pytest
 import yaml
 
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the backport (a test extra)
+    import tomli as tomllib
+
 REPO = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.skipif(shutil.which("git") is None, reason="git is needed for DVC")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(shutil.which("git") is None, reason="git is needed for DVC")]
+#: Every stage of dvc.yaml, foreach expanded.
+STAGES = {"synth", "preprocess@train", "preprocess@val", "preprocess@test", "maneuvers", "train",
+          "evaluate"}
 
 
 def _env() -> dict[str, str]:
@@ -35,13 +48,21 @@ def run(cwd: Path, *cmd: str) -> str:
     return res.stdout
 
 
+def code_folders() -> list[str]:
+    """The folders pyproject maps to packages (ssl_lanes/, pipeline/, train/)."""
+    pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
+    return sorted(set(pyproject["tool"]["setuptools"]["package-dir"].values()))
+
+
 def make_project(path: Path, **overrides: dict) -> Path:
-    """A git+DVC project with this repo's dvc.yaml, params.yaml (tiny profile) and code deps."""
+    """A git+DVC project with this repo's dvc.yaml, params.yaml (tiny profile) and all its code:
+    every package folder and pyproject.toml, so a code dependency dvc.yaml names is there."""
     path.mkdir(parents=True)
-    for name in ("dvc.yaml", "params.yaml", ".dvcignore"):
+    for name in ("dvc.yaml", "params.yaml", ".dvcignore", "pyproject.toml"):
         shutil.copy(REPO / name, path / name)
-    for code in ("pipeline", "train"):
-        shutil.copytree(REPO / code, path / code, ignore=shutil.ignore_patterns("__pycache__"))
+    for code in code_folders():
+        shutil.copytree(REPO / code, path / code,
+                        ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
     params = yaml.safe_load((path / "params.yaml").read_text())
     params["synth"]["profile"] = "tiny"
     params["preprocess"]["shard_size"] = 16  # several shards per split
@@ -64,11 +85,25 @@ def tree_files(root: Path) -> dict[str, bytes]:
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+def changed_stages(project: Path) -> set[str]:
+    """Stages `dvc status` reports as changed."""
+    return set(json.loads(run(project, "dvc", "status", "--json") or "{}"))
+
+
 @pytest.fixture(scope="module")
 def reproduced(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny project after one `dvc repro`; read-only for tests (see `project`)."""
     project = make_project(tmp_path_factory.mktemp("dvc") / "project")
     run(project, "dvc", "repro")
     return project
+
+
+@pytest.fixture
+def project(reproduced: Path, tmp_path: Path) -> Path:
+    """A private copy of `reproduced` (git history, DVC cache and outputs) a test may change."""
+    copy = tmp_path / "project"
+    shutil.copytree(reproduced, copy, symlinks=True)
+    return copy
 
 
 def test_repro_runs_the_whole_pipeline(reproduced: Path) -> None:
@@ -82,13 +117,10 @@ def test_repro_runs_the_whole_pipeline(reproduced: Path) -> None:
     assert metrics["param_count"] == 1_842_601 and metrics["num_scenes"] > 0
     assert "minFDE_6" in run(reproduced, "dvc", "metrics", "show")
     assert "up to date" in run(reproduced, "dvc", "status")
-    assert not (reproduced / "dvc.yaml").read_text() != (REPO / "dvc.yaml").read_text()
+    assert (reproduced / "dvc.yaml").read_text() == (REPO / "dvc.yaml").read_text()
 
 
-def test_pretext_experiment_reruns_only_train_and_evaluate(reproduced: Path,
-                                                           tmp_path: Path) -> None:
-    project = tmp_path / "exp"
-    shutil.copytree(reproduced, project, symlinks=True)
+def test_pretext_experiment_reruns_only_train_and_evaluate(project: Path) -> None:
     run(project, "git", "add", "-A")
     run(project, "git", "commit", "-qm", "baseline", "--allow-empty")
     out = run(project, "dvc", "exp", "run", "-S", "pretext=d2i", "-n", "d2i")
@@ -105,36 +137,57 @@ def test_rerun_gives_byte_identical_outputs(reproduced: Path, tmp_path: Path) ->
         assert tree_files(reproduced / folder) == tree_files(other / folder), folder
 
 
-def test_unrelated_param_does_not_rerun_preprocessing(reproduced: Path) -> None:
-    params = yaml.safe_load((reproduced / "params.yaml").read_text())
+def test_unrelated_param_does_not_rerun_preprocessing(project: Path) -> None:
+    params = yaml.safe_load((project / "params.yaml").read_text())
     params["preprocess"]["workers"] = 1  # does not change outputs, so it is not a dependency
-    (reproduced / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    assert "up to date" in run(reproduced, "dvc", "status")
+    (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    assert changed_stages(project) == set()
     params["preprocess"]["cross_dist"] = 5.0
-    (reproduced / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    status = run(reproduced, "dvc", "status")
-    assert "preprocess@train" in status and "synth" not in status.split("preprocess")[0]
-    params["preprocess"]["cross_dist"] = 6.0
-    params["preprocess"]["workers"] = 2
-    params["train"].update(steps=3, batch_size=8, checkpoint_every=2, log_every=1, num_workers=0)
-    params["evaluate"].update(batch_size=8, figure_scenes=2)
-    (reproduced / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    assert changed_stages(project) == {"preprocess@train", "preprocess@val", "preprocess@test"}
 
 
-def test_share_through_local_remote(reproduced: Path, tmp_path: Path) -> None:
+def _append(path: Path, text: str = "\n# changed\n") -> None:
+    path.write_text(path.read_text() + text)
+
+
+def test_touching_code_reruns_exactly_the_stages_that_run_it(project: Path) -> None:
+    # The test-only helpers: no stage imports them.
+    _append(project / "ssl_lanes/testing.py")
+    assert changed_stages(project) == set()
+    # The CLI and the params/errors/files modules it imports run in every stage.
+    for name in ("cli.py", "params.py", "errors.py", "files.py", "__init__.py"):
+        path = project / "ssl_lanes" / name
+        before = path.read_text()
+        _append(path)
+        assert changed_stages(project) == STAGES, name
+        path.write_text(before)
+    # Code of one part of the pipeline re-runs only the stages importing it: the figure code
+    # evaluate only; pipeline/maneuvers.py maneuvers, and train and evaluate, which import it
+    # (the labels reader; evaluate imports the trainer).
+    for rel, stages in (("train/figure.py", {"evaluate"}),
+                        ("pipeline/maneuvers.py", {"maneuvers", "train", "evaluate"})):
+        before = (project / rel).read_text()
+        _append(project / rel)
+        assert changed_stages(project) == stages, rel
+        (project / rel).write_text(before)
+    assert changed_stages(project) == set()
+
+
+def test_share_through_local_remote(project: Path, tmp_path: Path) -> None:
     remote = tmp_path / "remote"
-    run(reproduced, "dvc", "remote", "add", "-f", "-d", "team", str(remote))
-    run(reproduced, "git", "add", "-A")
-    run(reproduced, "git", "commit", "-qm", "pipeline")
-    run(reproduced, "dvc", "push", "--run-cache")
+    run(project, "dvc", "remote", "add", "-f", "-d", "team", str(remote))
+    run(project, "git", "add", "-A")
+    run(project, "git", "commit", "-qm", "pipeline")
+    run(project, "dvc", "push", "--run-cache")
     clone = tmp_path / "clone"
-    run(tmp_path, "git", "clone", "-q", str(reproduced), str(clone))
+    run(tmp_path, "git", "clone", "-q", str(project), str(clone))
     run(clone, "dvc", "pull")
-    assert tree_files(clone / "data/shards") == tree_files(reproduced / "data/shards")
+    assert tree_files(clone / "data/shards") == tree_files(project / "data/shards")
     assert "up to date" in run(clone, "dvc", "status")
     # A teammate can also rebuild from the pushed run-cache without recomputing.
     shutil.rmtree(clone / "data")
     out = run(clone, "dvc", "repro", "--pull")
     assert "Running stage" not in out
     assert filecmp.cmp(clone / "data/shards/train/part-00000.parquet",
-                       reproduced / "data/shards/train/part-00000.parquet", shallow=False)
+                       project / "data/shards/train/part-00000.parquet", shallow=False)
