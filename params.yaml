@@ -113,6 +113,7 @@ train:
   lr_decay_at: 0.775    # lr → lr_after after this fraction of training
   lr_after: 0.0001
   pretext_weight: 1.0
+  pretext_weighting: fixed  # fixed (pretext_weight) | uncertainty (learned log-variances)
   seed: 0
   device: auto          # auto | cpu | cuda
   amp: false

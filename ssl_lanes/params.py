@@ -207,6 +207,10 @@ class TrainParams:
     lr_decay_at: float = 0.775  # fraction of training after which lr drops (62 of 80 epochs)
     lr_after: float = 1e-4
     pretext_weight: float = 1.0  # α₂; the prediction loss has α₁ = 1
+    #: fixed: prediction + pretext_weight · Σ pretext losses; uncertainty: learned
+    #: homoscedastic-uncertainty weights (Kendall, Gal & Cipolla 2018), one log-variance s per
+    #: loss (prediction included): Σ exp(−s)·L + s.
+    pretext_weighting: Literal["fixed", "uncertainty"] = "fixed"
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda
     amp: bool = False  # bfloat16/float16 autocast on CUDA
@@ -273,7 +277,9 @@ class Params:
     synth: SynthParams = field(default_factory=SynthParams)
     preprocess: PreprocessParams = field(default_factory=PreprocessParams)
     maneuvers: ManeuverParams = field(default_factory=ManeuverParams)
-    pretext: str = "none"  # none | mask | d2i | maneuver | success
+    #: none | mask | d2i | maneuver | success, or a list of tasks trained together, e.g.
+    #: `dvc exp run -S 'pretext=[mask,success]'` (weighted by `train.pretext_weighting`).
+    pretext: str | tuple[str, ...] = "none"
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     mask: MaskParams = field(default_factory=MaskParams)
@@ -284,15 +290,37 @@ class Params:
     evaluate: EvaluateParams = field(default_factory=EvaluateParams)
 
     def __post_init__(self) -> None:
-        if self.pretext not in PRETEXT_TASKS:
-            raise ConfigError(f"pretext must be one of {', '.join(PRETEXT_TASKS)}, "
-                              f"got {self.pretext!r}")
+        names = (self.pretext,) if isinstance(self.pretext, str) else tuple(self.pretext)
+        tasks = PRETEXT_TASKS[1:]
+        if isinstance(self.pretext, str) and self.pretext not in PRETEXT_TASKS:
+            raise ConfigError(f"pretext must be one of {', '.join(PRETEXT_TASKS)} or a list of "
+                              f"tasks, got {self.pretext!r}")
+        if not isinstance(self.pretext, str) and (
+                not names or any(n not in tasks for n in names) or len(set(names)) < len(names)):
+            raise ConfigError(f"pretext: a list must name distinct tasks among "
+                              f"{', '.join(tasks)}, got {list(names)}")
+
+    @property
+    def pretext_tasks(self) -> tuple[str, ...]:
+        """The pretext tasks trained with the baseline, in the order given (() = baseline)."""
+        if isinstance(self.pretext, str):
+            return () if self.pretext == "none" else (self.pretext,)
+        return tuple(self.pretext)
+
+    @property
+    def pretext_name(self) -> str:
+        """"none", one task's name, or the tasks joined by "+" (for logs and file names)."""
+        return "+".join(self.pretext_tasks) or "none"
 
 
 def _check_scalar(hint: Any, value: Any, where: str) -> Any:
     """Accept `value` for a scalar field annotated `hint` (int, float, str, bool, or `X | None`)."""
     if typing.get_origin(hint) is tuple:
         items = typing.get_args(hint)
+        if len(items) == 2 and items[1] is Ellipsis:  # tuple[X, ...]: a list of any length
+            if not isinstance(value, (list, tuple)):
+                raise ConfigError(f"{where}: expected a list, got {value!r}")
+            return tuple(_check_scalar(items[0], v, where) for v in value)
         if not isinstance(value, (list, tuple)) or len(value) != len(items):
             raise ConfigError(f"{where}: expected a list of {len(items)} values, got {value!r}")
         return tuple(_check_scalar(t, v, where) for t, v in zip(items, value, strict=True))
@@ -302,6 +330,8 @@ def _check_scalar(hint: Any, value: Any, where: str) -> Any:
     if value is None and type(None) in args:
         return None
     for t in args:
+        if typing.get_origin(t) is tuple and isinstance(value, (list, tuple)):
+            return _check_scalar(t, value, where)
         if typing.get_origin(t) is Literal:
             if value in typing.get_args(t) and type(value) is not bool:
                 return value

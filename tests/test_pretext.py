@@ -13,17 +13,27 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ssl_lanes.errors import ConfigError
-from ssl_lanes.params import PRETEXT_TASKS, D2IParams, ManeuverTaskParams, MaskParams, Params
+from ssl_lanes.params import (
+    PRETEXT_TASKS,
+    D2IParams,
+    ManeuverTaskParams,
+    MaskParams,
+    Params,
+    TrainParams,
+    load_params,
+)
 from ssl_lanes.testing import random_scene
 from ssl_lanes.train.batch import SceneBatch, collate
 from ssl_lanes.train.model import SSLLanesNet
 from ssl_lanes.train.pretext import (
     TASKS,
+    CombinedPretext,
     DistanceToIntersection,
     LaneMasking,
     ManeuverClassification,
     PretextTask,
     SuccessClassification,
+    UncertaintyWeighting,
     attach_pretext,
     build_pretext,
 )
@@ -412,3 +422,93 @@ def test_head_learns_on_frozen_backbone(params: Params) -> None:
         losses.append(loss.item())
     assert all(math.isfinite(x) for x in losses)
     assert min(losses[-5:]) < 0.7 * losses[0], losses[::10]
+
+
+# ----------------------------------------------------------------------------- combined tasks
+
+
+def _combined_batch() -> SceneBatch:
+    batch = _toy_batch(seed=2).to("cpu", torch.float64)
+    batch.node_d2i = torch.arange(batch.num_nodes) % 7 - 1
+    batch.maneuver = torch.tensor([0, 3, -1, 5])
+    return batch
+
+
+def test_combined_tasks_are_each_tasks_own_loss(model: SSLLanesNet) -> None:
+    """One forward with the union of the masks; each term equals that task's loss alone."""
+    params = Params(pretext=("mask", "d2i", "maneuver", "success"))
+    combined = build_pretext(params.pretext_tasks, params, params.model,
+                             class_counts=np.ones(NUM_MANEUVERS)).double()
+    assert isinstance(combined, CombinedPretext) and combined.name == "mask+d2i+maneuver+success"
+    singles = {t.name: t for t in combined.tasks}
+    assert sum(p.numel() for p in combined.parameters()) == sum(
+        p.numel() for t in singles.values() for p in t.parameters())
+    batch = _combined_batch()
+    mask = combined.node_mask(batch, torch.Generator().manual_seed(4))
+    assert torch.equal(mask, singles["mask"].node_mask(batch, torch.Generator().manual_seed(4)))
+    out = model(batch, mask)
+    terms, diagnostics = combined.loss_terms(batch, out, model, mask)
+    assert list(terms) == ["mask", "d2i", "maneuver", "success"]
+    for name, task in singles.items():
+        torch.testing.assert_close(terms[name], task.loss(batch, out, model, mask)["pretext"])
+    assert {"mask_seg", "d2i_num", "maneuver_acc", "success_num_pos"} <= set(diagnostics)
+    total = combined.loss(batch, out, model, mask)["pretext"]
+    torch.testing.assert_close(total, sum(terms.values()))
+    with pytest.raises(ValueError):
+        CombinedPretext([singles["mask"]])
+
+
+def test_uncertainty_weighting_by_hand() -> None:
+    weights = UncertaintyWeighting(["prediction", "mask", "success"])
+    with torch.no_grad():
+        weights.log_vars.copy_(torch.tensor([0.0, 1.5, -0.5]))
+    losses = {"prediction": torch.tensor(2.0), "mask": torch.tensor(30.0),
+              "success": torch.tensor(0.25)}
+    total, logs = weights(losses)
+    want = 2.0 + (math.exp(-1.5) * 30.0 + 1.5) + (math.exp(0.5) * 0.25 - 0.5)
+    assert total.item() == pytest.approx(want)
+    assert logs["log_var_mask"].item() == 1.5 and not logs["log_var_mask"].requires_grad
+    total.backward()  # d/ds (e^{-s} L + s) = 1 − e^{-s} L
+    torch.testing.assert_close(weights.log_vars.grad, torch.tensor(
+        [1 - 2.0, 1 - math.exp(-1.5) * 30.0, 1 - math.exp(0.5) * 0.25]))
+
+
+@pytest.mark.parametrize("weighting", ["fixed", "uncertainty"])
+def test_train_step_weights_combined_losses(weighting: str) -> None:
+    """Gradients reach every head and, with learned weights, every log-variance; the weighted
+    total is what the trainer backpropagates."""
+    from ssl_lanes.train.trainer import train_step_losses
+
+    torch.manual_seed(0)
+    params = Params(pretext=("mask", "success"),
+                    train=TrainParams(pretext_weighting=weighting, pretext_weight=0.5))
+    net = SSLLanesNet().double()
+    attach_pretext(net, build_pretext(params.pretext_tasks, params, params.model))
+    if weighting == "uncertainty":
+        attach_pretext(net, UncertaintyWeighting(["prediction", "mask", "success"]))
+    batch = _combined_batch()
+    losses = train_step_losses(net, net.pretext_heads["mask+success"], batch, params,
+                               torch.Generator().manual_seed(1))
+    pred, mask, success = (losses[k] for k in ("total", "pretext_mask", "pretext_success"))
+    if weighting == "fixed":
+        torch.testing.assert_close(losses["loss"], pred + 0.5 * (mask + success))
+    else:  # log-variances start at 0: every weight is 1
+        torch.testing.assert_close(losses["loss"], pred + mask.double() + success.double())
+        assert {"log_var_prediction", "log_var_mask", "log_var_success"} <= set(losses)
+    losses["loss"].backward()
+    for name, head in net.pretext_heads.items():
+        for p_name, p in head.named_parameters():
+            assert p.grad is not None and p.grad.abs().sum() > 0, (name, p_name)
+
+
+def test_pretext_list_from_params_yaml(tmp_path) -> None:
+    path = tmp_path / "params.yaml"
+    path.write_text("pretext: [mask, success]\ntrain:\n  pretext_weighting: uncertainty\n")
+    params = load_params(path)
+    assert params.pretext_tasks == ("mask", "success") and params.pretext_name == "mask+success"
+    path.write_text("pretext: d2i\n")
+    assert load_params(path).pretext_tasks == ("d2i",)
+    for bad in ("[mask, mask]", "[none]", "[]", "[jigsaw]"):
+        path.write_text(f"pretext: {bad}\n")
+        with pytest.raises(ConfigError, match="pretext"):
+            load_params(path)

@@ -60,7 +60,7 @@ from .losses import prediction_loss
 from .metrics import forecast_metrics
 from .model import SSLLanesNet
 from .predict import export_model
-from .pretext import PretextTask, attach_pretext, build_pretext
+from .pretext import PretextTask, UncertaintyWeighting, attach_pretext, build_pretext
 
 #: TrainParams fields that change only how fast training runs, not what it computes.
 _RUNTIME_FIELDS = {"num_workers", "log_every", "val_every", "threads", "checkpoint_every",
@@ -124,10 +124,9 @@ def fingerprint(params: Params, shards: Path, labels: Path | None) -> str:
     the ~6 GB Argoverse train split — small next to any training run.
     """
     train = {k: v for k, v in dataclasses.asdict(params.train).items() if k not in _RUNTIME_FIELDS}
-    config = {"pretext": params.pretext, "model": dataclasses.asdict(params.model),
+    config = {"pretext": list(params.pretext_tasks), "model": dataclasses.asdict(params.model),
               "loss": dataclasses.asdict(params.loss), "train": train,
-              "task": dataclasses.asdict(getattr(params, params.pretext))
-              if params.pretext != "none" else None}
+              "task": {n: dataclasses.asdict(getattr(params, n)) for n in params.pretext_tasks}}
     files = [*shard_paths(Path(shards) / "train")]
     if labels is not None and (Path(labels) / "train.parquet").is_file():
         files.append(Path(labels) / "train.parquet")
@@ -221,9 +220,17 @@ def train_step_losses(model: SSLLanesNet, task: PretextTask | None, batch: Scene
                              batch.actor_future_valid, params.loss)  # float32 under autocast
     total = losses["total"] if world == 1 else _global_prediction_total(losses, params, world)
     if task is not None:
-        pre = task.loss(batch, out, model, node_mask)
-        losses.update(pre)
-        total = total + params.train.pretext_weight * pre["pretext"]
+        terms, diagnostics = task.loss_terms(batch, out, model, node_mask)
+        losses.update(diagnostics)
+        losses["pretext"] = torch.stack(list(terms.values())).sum()
+        if len(terms) > 1:
+            losses.update({f"pretext_{n}": v.detach() for n, v in terms.items()})
+        if UncertaintyWeighting.name in model.pretext_heads:
+            total, log_vars = model.pretext_heads[UncertaintyWeighting.name](
+                {"prediction": total, **terms})
+            losses.update(log_vars)
+        else:
+            total = total + params.train.pretext_weight * losses["pretext"]
     losses["loss"] = total
     return losses
 
@@ -313,7 +320,8 @@ def _setup(params: Params, shards_dir: Path, labels_dir: str | Path | None,
         # sharing this folder), and nothing else is touched (checkpoints/ persists across runs).
         remove_debris(out / "checkpoints" / "last.pt")
         remove_debris(out / "model.pt")
-    labels = Path(labels_dir) if labels_dir is not None and params.pretext == "maneuver" else None
+    needs_labels = "maneuver" in params.pretext_tasks or t.maneuver_balance != "none"
+    labels = Path(labels_dir) if labels_dir is not None and needs_labels else None
     label_table = read_labels(labels, "train") if labels is not None else None
     dataset = ShardDataset.for_training(shards_dir / "train", t, labels=label_table,
                                         rank=ddp.rank, world_size=ddp.world)
@@ -350,9 +358,11 @@ def _init_model(run: _Run) -> None:
     np.random.seed(t.seed)
     random.seed(t.seed)
     model = SSLLanesNet(run.params.model).to(run.device)
-    task = build_pretext(run.params.pretext, run.params, run.params.model,
+    task = build_pretext(run.params.pretext_tasks, run.params, run.params.model,
                          class_counts=run.class_counts)
     attach_pretext(model, task)
+    if task is not None and t.pretext_weighting == "uncertainty":
+        attach_pretext(model, UncertaintyWeighting(["prediction", *run.params.pretext_tasks]))
     run.model, run.task = model.to(run.device), task
     run.optimizer = torch.optim.Adam(model.parameters(), lr=t.lr)
     run.generator = torch.Generator(device=run.device).manual_seed(t.seed + 7919 * run.ddp.rank)
@@ -506,7 +516,7 @@ def _open_live(run: _Run, results_dir: str | Path, resumed: bool):
     t = run.params.train
     live = Live(dir=str(results_dir), resume=resumed, save_dvc_exp=False, dvcyaml=None,
                 report=None)
-    live.log_params({"pretext": run.params.pretext, "steps": run.total,
+    live.log_params({"pretext": run.params.pretext_name, "steps": run.total,
                      "world_size": run.ddp.world, "global_batch": t.batch_size * run.ddp.world})
     return live
 
@@ -534,7 +544,7 @@ def run_training(params: Params, shards_dir: str | Path, labels_dir: str | Path 
     pos = _resume(run)
     resumed_from = pos.step
     live = _open_live(run, results_dir, resumed=resumed_from > 0)
-    bar = tqdm(total=run.stop, initial=pos.step, desc=f"train [{params.pretext}]", unit="step",
+    bar = tqdm(total=run.stop, initial=pos.step, desc=f"train [{params.pretext_name}]", unit="step",
                disable=not (progress and run.ddp.main))
     batches = _batches(run, pos)
     start, scenes, last_loss = time.perf_counter(), 0, float("nan")

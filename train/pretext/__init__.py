@@ -8,6 +8,7 @@ from ssl_lanes.errors import ConfigError
 from ssl_lanes.params import ModelConfig, Params
 
 from .base import PretextTask, attach_pretext
+from .combined import CombinedPretext, UncertaintyWeighting
 from .d2i import DistanceToIntersection
 from .maneuver import ManeuverClassification
 from .masking import LaneMasking
@@ -21,16 +22,21 @@ TASKS: dict[str, type[PretextTask]] = {
 }
 
 
-def build_pretext(name: str, params: Params, model_config: ModelConfig,
+def build_pretext(name: str | tuple[str, ...], params: Params, model_config: ModelConfig,
                   class_counts: np.ndarray | None = None) -> PretextTask | None:
-    """The task `name` configured from `params` ("none" → None); `class_counts` (per maneuver
-    class, train split) is needed by maneuver with inverse-frequency class weights."""
-    if name == "none":
+    """The task `name` configured from `params` ("none" or () → None; several names → one
+    `CombinedPretext`); `class_counts` (per maneuver class, train split) is needed by maneuver
+    with inverse-frequency class weights."""
+    names = (() if name == "none" else (name,)) if isinstance(name, str) else tuple(name)
+    unknown = [n for n in names if n not in TASKS]
+    if unknown:
+        raise ConfigError(f"pretext must be none or among {', '.join(TASKS)}, got {unknown[0]!r}")
+    tasks = [TASKS[n].from_params(params, model_config, class_counts) for n in names]
+    if not tasks:
         return None
-    if name not in TASKS:
-        raise ConfigError(f"pretext must be none or one of {', '.join(TASKS)}, got {name!r}")
-    return TASKS[name].from_params(params, model_config, class_counts)
+    return tasks[0] if len(tasks) == 1 else CombinedPretext(tasks)
 
 
-__all__ = ["TASKS", "PretextTask", "attach_pretext", "build_pretext", "DistanceToIntersection",
-           "LaneMasking", "ManeuverClassification", "SuccessClassification"]
+__all__ = ["TASKS", "CombinedPretext", "PretextTask", "UncertaintyWeighting", "attach_pretext",
+           "build_pretext", "DistanceToIntersection", "LaneMasking", "ManeuverClassification",
+           "SuccessClassification"]

@@ -42,9 +42,16 @@ class PretextTask(nn.Module, ABC):
              node_mask: Tensor | None) -> dict[str, Tensor]:
         """{"pretext": scalar loss, plus detached diagnostics prefixed with the task name}."""
 
+    def loss_terms(self, batch: SceneBatch, out: dict[str, Tensor], model: SSLLanesNet,
+                   node_mask: Tensor | None) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """({task name: its loss}, detached diagnostics): one term per task, for weighting."""
+        got = dict(self.loss(batch, out, model, node_mask))
+        return {self.name: got.pop("pretext")}, got
 
-def attach_pretext(model: SSLLanesNet, task: PretextTask | None) -> None:
-    """Register `task` as `model.pretext_heads[task.name]` (on the model's device and dtype)."""
+
+def attach_pretext(model: SSLLanesNet, task: nn.Module | None) -> None:
+    """Register `task` (a task, or any training-only module with a `name`, such as the loss
+    weighting) as `model.pretext_heads[task.name]` (on the model's device and dtype)."""
     if task is None:
         return
     ref = next(model.parameters())
