@@ -15,8 +15,10 @@ through imports; a method called on an unknown receiver is followed into every p
 that name). A field access (`p.noise_sigma`) reads that field; anything the analysis does not
 model — a section passed to `asdict`, a non-project call, a f-string, stored on an attribute or a
 global, a `getattr` with a computed name — counts as reading the whole section (the Params object:
-every section), so the analysis over-approximates what runs and never misses a read. The one
-computed lookup it knows is `getattr(params, params.pretext)`: the pretext tasks' sections.
+every section), so the analysis over-approximates what runs and never misses a read. The
+computed lookups it knows are `getattr(params, params.pretext)` and `getattr(params, n)` with a
+variable name (the trainer's loop over `params.pretext_tasks`): the pretext tasks' sections.
+Properties of `Params` (`params.pretext_tasks`) are followed with `self` bound to the params.
 
 A read is covered when dvc.yaml lists its field or its whole section for the stage, or when the
 stage's definition interpolates it (`${preprocess.out}/train`: DVC sees the changed path), or
@@ -642,10 +644,15 @@ class _Walker:
         out: set = set()
         for v in base:
             if isinstance(v, Root):
+                params_cls = an.class_by_name.get("ssl_lanes.params.Params")
+                prop = params_cls.methods.get(attr) if params_cls is not None else None
                 if an.sections.get(attr):
                     out.add(Sec(attr))
                 elif attr in an.sections:
                     an.read(attr, None, node, mod)  # a scalar section (`pretext`)
+                elif prop is not None and {"property", "cached_property"} & _decorator_names(
+                        prop.node):  # e.g. `params.pretext_tasks`: follow it, self = Params
+                    out |= an.run(prop, {prop.node.args.args[0].arg: frozenset({v})})
                 else:
                     an.escape(frozenset({v}), node, mod)
             elif isinstance(v, Sec):
@@ -748,9 +755,11 @@ class _Walker:
         name = e.args[1]
         if isinstance(name, ast.Constant) and isinstance(name.value, str):
             return self.attribute(base, name.value, e)
-        if (any(isinstance(v, Root) for v in base) and isinstance(name, ast.Attribute)
-                and name.attr == "pretext"):
-            # getattr(params, params.pretext): the section of the configured pretext task.
+        if any(isinstance(v, Root) for v in base) and (
+                (isinstance(name, ast.Attribute) and name.attr == "pretext")
+                or isinstance(name, ast.Name)):
+            # getattr(params, params.pretext), or getattr(params, n) for n in
+            # params.pretext_tasks: the sections of the configured pretext tasks.
             out = frozenset(Sec(t) for t in PRETEXT_TASKS if t != "none")
             self.an.escape(base - frozenset({Root()}), e, self.module)
             return out
