@@ -90,12 +90,54 @@ stages:
       - results/maneuvers.json:
           cache: false
 
+  # The lane-masking model whose map encoder initialises train when train.init_map is pretrain
+  # (the paper's final recipe). pretrain.steps 0 (default): an untrained placeholder in seconds.
+  pretrain:
+    cmd: ssl-lanes pretrain
+    deps:
+      - ${preprocess.out}/train
+      - ${preprocess.out}/val
+      - ssl_lanes/__init__.py
+      - ssl_lanes/cli.py
+      - ssl_lanes/errors.py
+      - ssl_lanes/files.py
+      - ssl_lanes/params.py
+      - pipeline/__init__.py
+      - pipeline/constants.py
+      - pipeline/types.py
+      - pipeline/maneuvers.py
+      - pipeline/shards.py
+      - train/__init__.py
+      - train/batch.py
+      - train/data.py
+      - train/layers.py
+      - train/losses.py
+      - train/metrics.py
+      - train/model.py
+      - train/predict.py
+      - train/pretext
+      - train/pretrain.py
+      - train/trainer.py
+    params:
+      - pretrain
+      - model
+      - loss
+    outs:
+      - ${pretrain.out}/model.pt
+      - ${pretrain.out}/checkpoints:
+          persist: true
+          cache: false
+    metrics:
+      - results/pretrain/metrics.json:
+          cache: false
+
   train:
     cmd: ssl-lanes train
     deps:
       - ${preprocess.out}/train
       - ${preprocess.out}/val
       - ${maneuvers.out}
+      - ${pretrain.out}/model.pt  # read only when train.init_map is pretrain
       - ssl_lanes/__init__.py
       - ssl_lanes/cli.py
       - ssl_lanes/errors.py
@@ -157,7 +199,19 @@ stages:
       - pipeline/types.py
       - pipeline/maneuvers.py
       - pipeline/shards.py
-      - train
+      # train/ except pretrain.py (the pretrain stage's)
+      - train/__init__.py
+      - train/batch.py
+      - train/data.py
+      - train/evaluate.py
+      - train/figure.py
+      - train/layers.py
+      - train/losses.py
+      - train/metrics.py
+      - train/model.py
+      - train/predict.py
+      - train/pretext
+      - train/trainer.py
     params:
       - evaluate
       - maneuvers.out

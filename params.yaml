@@ -103,6 +103,26 @@ success:
   positives: anywhere   # anywhere: every node near the AGENT's end (the reference) | radius
   head: linear          # linear (the paper's Θ_ss) | mlp (LinearRes + linear)
 
+# The lane-masking model whose map encoder initialises training when train.init_map is
+# pretrain (the paper's final recipe). steps 0: no pretraining, an untrained placeholder.
+pretrain:
+  out: data/pretrain
+  steps: 0
+  batch_size: 32
+  lr: 0.001
+  lr_decay_at: 0.775
+  lr_after: 0.0001
+  pretext_weight: 1.0
+  seed: 0
+  rotation: none
+  mask:
+    ratio: 0.4
+    mode: lane
+    seg_weight: 0.7
+    ctr_weight: 0.3
+    ctr_units: range
+    head: linear
+
 # Training (docs/method.md#training).
 train:
   out: data/train
@@ -127,6 +147,7 @@ train:
   log_every: 20
   val_every: 0
   threads: 0
+  init_map: none        # none | pretrain (map encoder from the pretrain stage's masking model)
 
 # Evaluation on val (docs/method.md#metrics, noise: docs/method.md#validation-noise).
 evaluate:

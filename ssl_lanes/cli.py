@@ -96,12 +96,23 @@ def _cmd_maneuvers(args: argparse.Namespace, params: Params) -> int:
     return 0
 
 
+def _cmd_pretrain(args: argparse.Namespace, params: Params) -> int:
+    from .train.pretrain import run_pretraining
+
+    path = run_pretraining(params, shards_dir=params.preprocess.out, results_dir=args.results,
+                           max_steps=args.max_steps)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"pretrain: {path} ({params.pretrain.steps} steps)")
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace, params: Params) -> int:
     from .train.trainer import run_training
 
     summary = run_training(params, shards_dir=params.preprocess.out,
                            labels_dir=params.maneuvers.out, results_dir=args.results,
-                           max_steps=args.max_steps)
+                           max_steps=args.max_steps,
+                           init_map_from=Path(params.pretrain.out) / "model.pt")
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"train: {json.dumps(asdict(summary))}")
     return 0
@@ -149,6 +160,12 @@ def build_parser() -> argparse.ArgumentParser:
     man.add_argument("--metrics", help="summary metrics JSON (agreement, timings)")
     man.add_argument("--report", help="full report JSON (counts, confusion matrices, params)")
     man.set_defaults(func=_cmd_maneuvers)
+
+    pt = sub.add_parser("pretrain", help="the lane-masking model that initialises the map "
+                        "encoder when train.init_map is pretrain")
+    pt.add_argument("--results", default="results/pretrain", help="DVCLive folder")
+    pt.add_argument("--max-steps", type=int, help="stop after this many steps (smoke tests)")
+    pt.set_defaults(func=_cmd_pretrain)
 
     tr = sub.add_parser("train", help="train the baseline + params' pretext task from the shards")
     tr.add_argument("--results", default="results/train", help="DVCLive folder")

@@ -230,6 +230,9 @@ class TrainParams:
     log_every: int = 20  # steps
     val_every: int = 0  # steps between validation passes; 0 = only at the end
     threads: int = 0  # torch intra-op threads per process; 0 = torch default
+    #: pretrain: initialise the map encoder from the `pretrain` stage's lane-masking model (the
+    #: paper's final recipe, with `rotation: discrete12`); none: random initialisation.
+    init_map: Literal["none", "pretrain"] = "none"
 
     def __post_init__(self) -> None:
         if self.rotation not in ("none", "random", "discrete12"):
@@ -242,6 +245,31 @@ class TrainParams:
             raise ConfigError("train.other_city_fraction must be in [0, 1]")
         if self.epochs <= 0 and self.steps < 1:
             raise ConfigError("train: set epochs > 0 or steps >= 1")
+
+
+@dataclass(frozen=True)
+class PretrainParams:
+    """`pretrain`: the lane-masking model whose map encoder initialises `train` when
+    `train.init_map` is `pretrain` (the paper's final recipe). Its own schedule and mask settings:
+    changing a `train`, `mask` or pretext parameter never retrains it; its own section, `model`
+    and `loss` do."""
+
+    out: str = "data/pretrain"
+    #: Optimiser steps; 0 = no pretraining: the stage writes an untrained placeholder in seconds
+    #: (and `train.init_map: pretrain` refuses it).
+    steps: int = 0
+    batch_size: int = 32
+    lr: float = 1e-3
+    lr_decay_at: float = 0.775
+    lr_after: float = 1e-4
+    pretext_weight: float = 1.0
+    seed: int = 0
+    rotation: Literal["none", "random", "discrete12"] = "none"
+    mask: MaskParams = field(default_factory=MaskParams)
+
+    def __post_init__(self) -> None:
+        if self.steps < 0 or self.batch_size < 1:
+            raise ConfigError("pretrain.steps must be >= 0 and pretrain.batch_size >= 1")
 
 
 @dataclass(frozen=True)
@@ -286,6 +314,7 @@ class Params:
     d2i: D2IParams = field(default_factory=D2IParams)
     maneuver: ManeuverTaskParams = field(default_factory=ManeuverTaskParams)
     success: SuccessParams = field(default_factory=SuccessParams)
+    pretrain: PretrainParams = field(default_factory=PretrainParams)
     train: TrainParams = field(default_factory=TrainParams)
     evaluate: EvaluateParams = field(default_factory=EvaluateParams)
 

@@ -7,6 +7,7 @@ Every test that changes a project works on its own copy of the reproduced one.
 
 from __future__ import annotations
 
+import copy
 import filecmp
 import json
 import os
@@ -27,8 +28,8 @@ REPO = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(shutil.which("git") is None, reason="git is needed for DVC")]
 #: Every stage of dvc.yaml, foreach expanded.
-STAGES = {"synth", "preprocess@train", "preprocess@val", "preprocess@test", "maneuvers", "train",
-          "evaluate"}
+STAGES = {"synth", "preprocess@train", "preprocess@val", "preprocess@test", "maneuvers",
+          "pretrain", "train", "evaluate"}
 
 
 def _env() -> dict[str, str]:
@@ -147,6 +148,40 @@ def test_unrelated_param_does_not_rerun_preprocessing(project: Path) -> None:
     assert changed_stages(project) == {"preprocess@train", "preprocess@val", "preprocess@test"}
 
 
+def test_pretrain_reruns_for_its_own_params_only(project: Path) -> None:
+    """The mask-pretrained initialiser has its own section: a train, mask or pretext change never
+    retrains it; its own section does (and then train and evaluate, which depend on it)."""
+    params = yaml.safe_load((project / "params.yaml").read_text())
+    original = copy.deepcopy(params)
+    for section, key, value in (("train", "lr", 0.002), ("mask", "ratio", 0.3),
+                                ("evaluate", "noise_sigma", 0.2)):
+        params[section][key] = value
+        (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+        want = {"evaluate"} if section == "evaluate" else {"train", "evaluate"}
+        assert changed_stages(project) == want, (section, key)
+        params = copy.deepcopy(original)
+    params["pretrain"]["seed"] = 1
+    (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    assert changed_stages(project) == {"pretrain", "train", "evaluate"}
+
+
+def test_final_recipe_and_combined_tasks_run_as_experiments(project: Path) -> None:
+    """The paper's final recipe (map encoder from a lane-masking model, 12 rotations) and two
+    tasks trained together run through `dvc exp run`, and the recipe's train loads the encoder."""
+    run(project, "git", "add", "-A")
+    run(project, "git", "commit", "-qm", "baseline", "--allow-empty")
+    out = run(project, "dvc", "exp", "run", "-n", "recipe", "-S", "pretrain.steps=2",
+              "-S", "train.init_map=pretrain", "-S", "train.rotation=discrete12")
+    ran = {line.split("'")[1] for line in out.splitlines() if line.startswith("Running stage")}
+    assert ran == {"pretrain", "train", "evaluate"}, out
+    out = run(project, "dvc", "exp", "run", "-n", "combined", "-S", "pretext=[mask,success]",
+              "-S", "train.pretext_weighting=uncertainty")
+    ran = {line.split("'")[1] for line in out.splitlines() if line.startswith("Running stage")}
+    assert ran == {"train", "evaluate"}, out
+    table = run(project, "dvc", "exp", "show", "--no-pager", "--md")
+    assert "recipe" in table and "combined" in table
+
+
 def _append(path: Path, text: str = "\n# changed\n") -> None:
     path.write_text(path.read_text() + text)
 
@@ -163,10 +198,11 @@ def test_touching_code_reruns_exactly_the_stages_that_run_it(project: Path) -> N
         assert changed_stages(project) == STAGES, name
         path.write_text(before)
     # Code of one part of the pipeline re-runs only the stages importing it: the figure code
-    # evaluate only; pipeline/maneuvers.py maneuvers, and train and evaluate, which import it
-    # (the labels reader; evaluate imports the trainer).
-    for rel, stages in (("train/figure.py", {"evaluate"}),
-                        ("pipeline/maneuvers.py", {"maneuvers", "train", "evaluate"})):
+    # evaluate only; the pretrain module pretrain only; pipeline/maneuvers.py maneuvers, and
+    # pretrain, train and evaluate, which import it (the labels reader; all import the trainer).
+    for rel, stages in (("train/figure.py", {"evaluate"}), ("train/pretrain.py", {"pretrain"}),
+                        ("pipeline/maneuvers.py", {"maneuvers", "pretrain", "train",
+                                                   "evaluate"})):
         before = (project / rel).read_text()
         _append(project / rel)
         assert changed_stages(project) == stages, rel

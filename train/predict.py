@@ -7,8 +7,9 @@
     fc = forecast(model, list(islice(iter_scenes("data/shards/val"), 32)))  # fc.modes_world ...
 
 An exported model file is `torch.save` of {"format": "ssl-lanes-model", "version": 1,
-"model_config": asdict(ModelConfig), "state_dict": inference_state_dict(), "param_count": n}:
-the forecaster only, without pretext heads, loadable with `weights_only=True`.
+"model_config": asdict(ModelConfig), "state_dict": inference_state_dict(), "param_count": n,
+"trained_steps": optimiser steps behind it (None when unknown)}: the forecaster only, without
+pretext heads, loadable with `weights_only=True`.
 """
 
 from __future__ import annotations
@@ -39,19 +40,19 @@ def inference_param_count(model: SSLLanesNet) -> int:
                if not name.startswith("pretext_heads."))
 
 
-def export_model(model: SSLLanesNet, path: str | Path) -> Path:
+def export_model(model: SSLLanesNet, path: str | Path, trained_steps: int | None = None) -> Path:
     """Write the inference model file (format in the module docstring), atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().clone() for k, v in model.inference_state_dict().items()}
     payload = {"format": MODEL_FORMAT, "version": MODEL_VERSION,
                "model_config": asdict(model.config), "state_dict": state,
-               "param_count": inference_param_count(model)}
+               "param_count": inference_param_count(model), "trained_steps": trained_steps}
     return atomic_write(path, lambda f: torch.save(payload, f))
 
 
-def load_model(path: str | Path, device: str | torch.device = "cpu") -> SSLLanesNet:
-    """An exported model file → `SSLLanesNet` in eval mode on `device`."""
+def read_model_file(path: str | Path) -> dict:
+    """The checked payload of an exported model file (DataError naming the file otherwise)."""
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as exc:
@@ -61,6 +62,12 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> SSLLanes
     if payload.get("version") != MODEL_VERSION:
         raise DataError(path, f"model file version {payload.get('version')}, this code reads "
                               f"{MODEL_VERSION}")
+    return payload
+
+
+def load_model(path: str | Path, device: str | torch.device = "cpu") -> SSLLanesNet:
+    """An exported model file → `SSLLanesNet` in eval mode on `device`."""
+    payload = read_model_file(path)
     model = SSLLanesNet(ModelConfig(**payload["model_config"]))
     model.load_state_dict(payload["state_dict"])
     count = inference_param_count(model)

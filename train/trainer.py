@@ -47,7 +47,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from ssl_lanes.errors import DataError, SSLLanesError
+from ssl_lanes.errors import ConfigError, DataError, SSLLanesError
 from ssl_lanes.files import atomic_write, remove_debris
 from ssl_lanes.params import Params
 
@@ -59,7 +59,7 @@ from .data import ShardDataset, make_loader
 from .losses import prediction_loss
 from .metrics import forecast_metrics
 from .model import SSLLanesNet
-from .predict import export_model
+from .predict import export_model, read_model_file
 from .pretext import PretextTask, UncertaintyWeighting, attach_pretext, build_pretext
 
 #: TrainParams fields that change only how fast training runs, not what it computes.
@@ -114,7 +114,8 @@ def _file_digest(path: Path) -> bytes:
     return h.digest()
 
 
-def fingerprint(params: Params, shards: Path, labels: Path | None) -> str:
+def fingerprint(params: Params, shards: Path, labels: Path | None,
+                init_map_from: Path | None = None) -> str:
     """Hash of everything that determines the trained weights: the configuration (less the
     runtime fields) and the bytes of the train shards under `shards/train` and, when given, the
     train labels `labels/train.parquet`.
@@ -130,6 +131,8 @@ def fingerprint(params: Params, shards: Path, labels: Path | None) -> str:
     files = [*shard_paths(Path(shards) / "train")]
     if labels is not None and (Path(labels) / "train.parquet").is_file():
         files.append(Path(labels) / "train.parquet")
+    if init_map_from is not None and Path(init_map_from).is_file():
+        files.append(Path(init_map_from))
     h = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
     for p in files:
         h.update(f"{p.parent.name}/{p.name}:{p.stat().st_size}:".encode())
@@ -296,6 +299,7 @@ class _Run:
     task: PretextTask | None = None
     optimizer: torch.optim.Optimizer | None = None
     generator: torch.Generator | None = None
+    init_map_from: Path | None = None  # exported model whose map encoder starts the run
 
     @property
     def ckpt_path(self) -> Path:
@@ -303,7 +307,7 @@ class _Run:
 
 
 def _setup(params: Params, shards_dir: Path, labels_dir: str | Path | None,
-           max_steps: int | None) -> _Run:
+           max_steps: int | None, init_map_from: Path | None = None) -> _Run:
     """Device, process group, debris removal, data, schedule length, model and optimiser."""
     t = params.train
     device = pick_device(t.device, int(os.environ.get("LOCAL_RANK", "0")))
@@ -340,7 +344,9 @@ def _setup(params: Params, shards_dir: Path, labels_dir: str | Path | None,
         class_counts = np.bincount(codes[codes >= 0], minlength=len(Maneuver))
     use_amp = t.amp and device.type == "cuda"
     run = _Run(params=params, ddp=ddp, device=device, shards_dir=shards_dir, out=out,
-               key=fingerprint(params, shards_dir, labels), dataset=dataset,
+               key=fingerprint(params, shards_dir, labels,
+                               init_map_from if t.init_map == "pretrain" else None),
+               dataset=dataset, init_map_from=init_map_from,
                loader=make_loader(dataset, t.batch_size, t.num_workers), val_loader=val_loader,
                total=total, stop=min(total, max_steps) if max_steps is not None else total,
                class_counts=class_counts,
@@ -358,6 +364,8 @@ def _init_model(run: _Run) -> None:
     np.random.seed(t.seed)
     random.seed(t.seed)
     model = SSLLanesNet(run.params.model).to(run.device)
+    if t.init_map == "pretrain":
+        init_map_encoder(model, run.init_map_from)
     task = build_pretext(run.params.pretext_tasks, run.params, run.params.model,
                          class_counts=run.class_counts)
     attach_pretext(model, task)
@@ -526,7 +534,7 @@ def _finish(run: _Run, pos: Position, live, seconds: float) -> Path:
     checkpoint was written by the loop's cadence block.)"""
     model_path = run.out / "model.pt"
     if run.ddp.main:
-        export_model(run.model, model_path)
+        export_model(run.model, model_path, trained_steps=pos.step)
         live.summary["train/steps"] = pos.step
         live.summary["train/seconds"] = round(seconds, 2)
         live.end()
@@ -535,12 +543,31 @@ def _finish(run: _Run, pos: Position, live, seconds: float) -> Path:
     return model_path
 
 
+def init_map_encoder(model: SSLLanesNet, path: Path | None) -> None:
+    """Copy the map encoder (MapNet) of the exported model at `path` into `model`."""
+    if path is None:
+        raise ConfigError("train.init_map pretrain needs the pretrain stage's model file")
+    payload = read_model_file(path)
+    if not payload.get("trained_steps"):
+        raise ConfigError(f"{path}: trained for {payload.get('trained_steps')} steps, nothing to "
+                          "initialise from: set pretrain.steps (e.g. -S pretrain.steps=1000)")
+    prefix = "map_net."
+    state = {k[len(prefix):]: v for k, v in payload["state_dict"].items() if k.startswith(prefix)}
+    try:
+        model.map_net.load_state_dict(state)
+    except RuntimeError as exc:
+        raise DataError(path, f"its map encoder does not fit this model config ({_one_line(exc)})"
+                        ) from None
+
+
 def run_training(params: Params, shards_dir: str | Path, labels_dir: str | Path | None,
                  results_dir: str | Path = "results/train", max_steps: int | None = None,
-                 progress: bool = True) -> TrainSummary:
-    """Train (or resume) and export `<train.out>/model.pt`. `max_steps` stops early (tests)."""
+                 progress: bool = True, init_map_from: str | Path | None = None) -> TrainSummary:
+    """Train (or resume) and export `<train.out>/model.pt`. `max_steps` stops early (tests);
+    `init_map_from`: the exported model whose map encoder `train.init_map: pretrain` loads."""
     t = params.train
-    run = _setup(params, Path(shards_dir), labels_dir, max_steps)
+    run = _setup(params, Path(shards_dir), labels_dir, max_steps,
+                 Path(init_map_from) if init_map_from is not None else None)
     pos = _resume(run)
     resumed_from = pos.step
     live = _open_live(run, results_dir, resumed=resumed_from > 0)
