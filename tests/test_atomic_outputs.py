@@ -268,3 +268,20 @@ def test_concurrent_preprocess_into_one_output(root: Path, tmp_path: Path) -> No
     (line,) = second.stderr.strip().splitlines()
     assert f"{out / 'val'}: being written by another process (pid {os.getpid()}" in line
     assert tree(out / "val") == reference
+
+
+def test_train_and_evaluate_take_their_outputs_lock(tmp_path: Path) -> None:
+    """A second train into the same train.out, or evaluate into the same folder, stops at once
+    with the holder's line, before reading or writing anything."""
+    from ssl_lanes.params import EvaluateParams, Params, TrainParams
+    from ssl_lanes.train.evaluate import run_evaluate
+    from ssl_lanes.train.trainer import run_training
+
+    params = Params(train=TrainParams(out=str(tmp_path / "train")))
+    with output_lock(tmp_path / "train" / "checkpoints"), pytest.raises(
+            OutputBusy, match=f"pid {os.getpid()}"):
+        run_training(params, tmp_path / "no-shards", None, results_dir=tmp_path / "r")
+    with output_lock(tmp_path / "eval"), pytest.raises(OutputBusy, match=f"pid {os.getpid()}"):
+        run_evaluate(tmp_path / "no-model.pt", tmp_path / "no-shards",
+                     EvaluateParams(out=str(tmp_path / "eval")))
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".eval.lock", "train"]

@@ -32,7 +32,7 @@ import pyarrow.parquet as pq
 import torch
 
 from ssl_lanes.errors import DataError
-from ssl_lanes.files import atomic_write_json
+from ssl_lanes.files import atomic_write_json, output_lock
 from ssl_lanes.params import EvaluateParams
 
 from ..pipeline.maneuvers import CLASS_NAMES, read_labels
@@ -231,19 +231,21 @@ def run_evaluate(model_path: str | Path, val_shard_dir: str | Path, params: Eval
     """`evaluate` of the exported model at `model_path` on the shards in `val_shard_dir`, in
     shard order, with `params`' validation noise and scene subset (`city`, `subset`). With the
     maneuvers stage's `labels_dir`, metrics.json also breaks minFDE₆ / MR₆ down by pseudo-label.
-    Unusable shards (e.g. the test split, without futures) raise `DataError`."""
-    model = load_model(model_path, device)
-    labels = None
-    if labels_dir is not None and (Path(labels_dir) / "val.parquet").exists():
-        labels = read_labels(labels_dir, "val")
-    elif evaluation_selection(params).needs_labels:
-        raise DataError(Path(labels_dir or "data/maneuvers") / "val.parquet",
-                        f"evaluate.subset {params.subset} needs the maneuver labels: run "
-                        "`ssl-lanes maneuvers`")
-    dataset = ShardDataset.for_evaluation(val_shard_dir, params, labels=labels,
-                                          block_size=params.batch_size)
-    try:
-        return evaluate(model, make_loader(dataset, params.batch_size, num_workers), params,
-                        device)
-    except ValueError as exc:
-        raise DataError(val_shard_dir, str(exc)) from None
+    Unusable shards (e.g. the test split, without futures) raise `DataError`. Holds the output
+    folder's lock throughout: a second evaluate into it exits with one line naming the first."""
+    with output_lock(params.out):
+        model = load_model(model_path, device)
+        labels = None
+        if labels_dir is not None and (Path(labels_dir) / "val.parquet").exists():
+            labels = read_labels(labels_dir, "val")
+        elif evaluation_selection(params).needs_labels:
+            raise DataError(Path(labels_dir or "data/maneuvers") / "val.parquet",
+                            f"evaluate.subset {params.subset} needs the maneuver labels: run "
+                            "`ssl-lanes maneuvers`")
+        dataset = ShardDataset.for_evaluation(val_shard_dir, params, labels=labels,
+                                              block_size=params.batch_size)
+        try:
+            return evaluate(model, make_loader(dataset, params.batch_size, num_workers), params,
+                            device)
+        except ValueError as exc:
+            raise DataError(val_shard_dir, str(exc)) from None

@@ -48,7 +48,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from ssl_lanes.errors import ConfigError, DataError, SSLLanesError
-from ssl_lanes.files import atomic_write, remove_debris
+from ssl_lanes.files import atomic_write, output_lock, remove_debris
 from ssl_lanes.params import Params
 
 from ..pipeline.maneuvers import read_labels
@@ -564,7 +564,19 @@ def run_training(params: Params, shards_dir: str | Path, labels_dir: str | Path 
                  results_dir: str | Path = "results/train", max_steps: int | None = None,
                  progress: bool = True, init_map_from: str | Path | None = None) -> TrainSummary:
     """Train (or resume) and export `<train.out>/model.pt`. `max_steps` stops early (tests);
-    `init_map_from`: the exported model whose map encoder `train.init_map: pretrain` loads."""
+    `init_map_from`: the exported model whose map encoder `train.init_map: pretrain` loads.
+
+    Rank 0 holds the output's lock for the whole run: a second run into the same `train.out`
+    exits with one line naming the first instead of sharing its checkpoint."""
+    with output_lock(Path(params.train.out) / "checkpoints") if int(
+            os.environ.get("RANK", "0")) == 0 else nullcontext():
+        return _run_training(params, shards_dir, labels_dir, results_dir, max_steps, progress,
+                             init_map_from)
+
+
+def _run_training(params: Params, shards_dir: str | Path, labels_dir: str | Path | None,
+                  results_dir: str | Path, max_steps: int | None, progress: bool,
+                  init_map_from: str | Path | None) -> TrainSummary:
     t = params.train
     run = _setup(params, Path(shards_dir), labels_dir, max_steps,
                  Path(init_map_from) if init_map_from is not None else None)
