@@ -15,10 +15,11 @@ through imports; a method called on an unknown receiver is followed into every p
 that name). A field access (`p.noise_sigma`) reads that field; anything the analysis does not
 model — a section passed to `asdict`, a non-project call, a f-string, stored on an attribute or a
 global, a `getattr` with a computed name — counts as reading the whole section (the Params object:
-every section), so the analysis over-approximates what runs and never misses a read. The
-computed lookups it knows are `getattr(params, params.pretext)` and `getattr(params, n)` with a
-variable name (the trainer's loop over `params.pretext_tasks`): the pretext tasks' sections.
-Properties of `Params` (`params.pretext_tasks`) are followed with `self` bound to the params.
+every section), so the analysis over-approximates what runs and never misses a read. The one
+computed lookup it knows is `getattr(params, name)` where `name` derives from `params.pretext`
+(`params.pretext`, `for n in params.pretext_tasks`): the pretext tasks' sections; any other
+computed name reads every section. Properties of `Params` (`params.pretext_tasks`) are followed
+with `self` bound to the params.
 
 A read is covered when dvc.yaml lists its field or its whole section for the stage, or when the
 stage's definition interpolates it (`${preprocess.out}/train`: DVC sees the changed path), or
@@ -252,6 +253,11 @@ class Obj:
 
     def get(self, name: str) -> frozenset:
         return next((v for k, v in self.fields if k == name), frozenset())
+
+
+@dataclass(frozen=True)
+class TaskName:
+    """A value derived from `params.pretext`: the name(s) of the configured pretext task(s)."""
 
 
 Vals = frozenset
@@ -650,6 +656,8 @@ class _Walker:
                     out.add(Sec(attr))
                 elif attr in an.sections:
                     an.read(attr, None, node, mod)  # a scalar section (`pretext`)
+                    if attr == "pretext":
+                        out.add(TaskName())
                 elif prop is not None and {"property", "cached_property"} & _decorator_names(
                         prop.node):  # e.g. `params.pretext_tasks`: follow it, self = Params
                     out |= an.run(prop, {prop.node.args.args[0].arg: frozenset({v})})
@@ -755,11 +763,8 @@ class _Walker:
         name = e.args[1]
         if isinstance(name, ast.Constant) and isinstance(name.value, str):
             return self.attribute(base, name.value, e)
-        if any(isinstance(v, Root) for v in base) and (
-                (isinstance(name, ast.Attribute) and name.attr == "pretext")
-                or isinstance(name, ast.Name)):
-            # getattr(params, params.pretext), or getattr(params, n) for n in
-            # params.pretext_tasks: the sections of the configured pretext tasks.
+        if any(isinstance(v, Root) for v in base) and TaskName() in args[1][1]:
+            # getattr(params, <a pretext task name>): the sections of the pretext tasks.
             out = frozenset(Sec(t) for t in PRETEXT_TASKS if t != "none")
             self.an.escape(base - frozenset({Root()}), e, self.module)
             return out
@@ -1034,11 +1039,23 @@ def _cmd_b(args, params):
     import pkg.sub.other
     return pkg.sub.other.go(params.evaluate)
 
+def _cmd_c(args, params):
+    import dataclasses
+    task = params.pretext
+    return dataclasses.asdict(getattr(params, task))
+
+def _cmd_d(args, params):
+    return getattr(params, args.section).seed
+
 def build_parser(sub):
     a = sub.add_parser("a")
     a.set_defaults(func=_cmd_a)
     b = sub.add_parser("b")
     b.set_defaults(func=_cmd_b)
+    c = sub.add_parser("c")
+    c.set_defaults(func=_cmd_c)
+    d = sub.add_parser("d")
+    d.set_defaults(func=_cmd_d)
 """,
     "pkg/util.py": "def helper(x):\n    return x\n",
     "sub/__init__.py": "",
@@ -1086,3 +1103,8 @@ def test_analysis_on_a_known_project(tmp_path: Path) -> None:
     assert params_read("a", modules, tmp_path)[0] == {
         ("synth", "profile"), ("data", "root"), ("pretext", None)}
     assert params_read("b", modules, tmp_path)[0] == {("evaluate", None)}
+    # getattr with a name derived from `pretext`: the task sections; with any other name: all.
+    tasks = {(t, None) for t in PRETEXT_TASKS if t != "none"}
+    assert params_read("c", modules, tmp_path)[0] == {("pretext", None)} | tasks
+    assert params_read("d", modules, tmp_path)[0] == {
+        (f.name, None) for f in dataclasses.fields(Params)}
