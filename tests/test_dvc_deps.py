@@ -59,13 +59,7 @@ EXEMPT: dict[tuple[str, str, str], str] = {
     # Worker processes: each shard is computed by one worker from its own inputs, so the shards are
     # byte-identical for any count (tests/test_dvc_pipeline.py changes it and expects no re-run).
     ("preprocess@*", "preprocess", "workers"): "parallelism only",
-    # TEMPORARY: the trainer's validation loader still takes `params.evaluate` (noise settings);
-    # it is being changed to noise-free validation that reads no `evaluate` field. Remove this
-    # entry when that lands — the test then fails if train reads `evaluate` again.
-    ("train", "evaluate", "*"): "validation loader (being removed from the trainer)",
 }
-#: Entries that may match nothing (changes in flight); every other entry must still match a read.
-TEMPORARY = {("train", "evaluate", "*")}
 
 
 # ------------------------------------------------------------------------------------------
@@ -958,7 +952,7 @@ def check(root: Path, dvc_yaml: dict | None = None, params: dict | None = None) 
         files, reads, why = analyse(root, subcommand_of(stage))
         problems += _code_problems(stage, files, project_files, code_roots)
         problems += _param_problems(stage, reads, why, params, used)
-    for key in sorted(set(EXEMPT) - used - TEMPORARY):
+    for key in sorted(set(EXEMPT) - used):
         problems.append(f"exemption {key} matches no read any more: remove it")
     return problems
 

@@ -399,7 +399,8 @@ def test_success_logits_batch_independent(model: SSLLanesNet) -> None:
     Params(pretext="d2i"),
     Params(pretext="d2i", d2i=D2IParams(loss="classification")),
     Params(pretext="maneuver", maneuver=ManeuverTaskParams(class_weights="inverse_frequency")),
-    Params(pretext="success"),
+    # ~18 s on 2 cores (the others ~2.5 s)
+    pytest.param(Params(pretext="success"), marks=pytest.mark.slow),
 ], ids=["mask", "mask-random", "d2i", "d2i-cls", "maneuver", "success"])
 def test_head_learns_on_frozen_backbone(params: Params) -> None:
     torch.manual_seed(0)

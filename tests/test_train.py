@@ -21,6 +21,9 @@ from ssl_lanes.pipeline.synth.dataset import generate_dataset
 from ssl_lanes.train.predict import load_model
 from ssl_lanes.train.trainer import run_training
 
+# Real training runs, in process and as subprocesses (SIGKILL, 2-process DDP): ~90 s on 2 cores.
+pytestmark = pytest.mark.slow
+
 
 def build(root: Path, train: int, val: int) -> Path:
     generate_dataset(root / "raw", profile="tiny", seed=11,

@@ -341,6 +341,7 @@ sys.exit(cli.main(sys.argv[1:]))
 """
 
 
+@pytest.mark.slow  # two gloo processes
 @pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed missing")
 def test_nan_on_one_rank_stops_every_rank(shards: Path, tmp_path: Path) -> None:
     script = tmp_path / "nan_rank1.py"
