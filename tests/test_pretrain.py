@@ -79,6 +79,7 @@ def shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return base / "shards"
 
 
+@pytest.mark.slow  # pretraining then training: ~26 s on 2 cores
 def test_placeholder_then_recipe_from_a_trained_encoder(shards: Path, tmp_path: Path) -> None:
     train = TrainParams(out=str(tmp_path / "train"), steps=2, batch_size=4, num_workers=0,
                         init_map="pretrain", rotation="discrete12")
