@@ -281,22 +281,6 @@ def lane_distances(points: np.ndarray, headings: np.ndarray, node_ctrs: np.ndarr
     return out
 
 
-def nearest_aligned_lane(points: np.ndarray, headings: np.ndarray, node_ctrs: np.ndarray,
-                         node_feats: np.ndarray, lane_idcs: np.ndarray,
-                         heading_tolerance_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per point: the nearest heading-aligned lane (lowest index on ties; -1 if none) and its
-    distance (inf if none); see `lane_distances`."""
-    lane_idcs = np.asarray(lane_idcs, dtype=np.int64)
-    num = int(lane_idcs.max()) + 1 if lane_idcs.size else 0
-    dist = lane_distances(points, headings, node_ctrs, node_feats, lane_idcs, num,
-                          heading_tolerance_deg)
-    if num == 0:
-        return np.full(len(dist), -1, dtype=np.int64), np.full(len(dist), np.inf)
-    lane = np.argmin(dist, axis=1)
-    best = dist[np.arange(len(dist)), lane]
-    return np.where(np.isfinite(best), lane, -1), best
-
-
 def successor_reach(starts: np.ndarray, suc_pairs: np.ndarray, hops: int,
                     num_lanes: int | None = None) -> np.ndarray:
     """(L,) bool: lanes reachable from any of `starts` in 0..hops successor steps (pairs [i, j])."""

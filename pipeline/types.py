@@ -222,6 +222,3 @@ class CityMap:
     def rows_near(self, x: float, y: float, radius: float) -> np.ndarray:
         """Rows whose bbox overlaps the square [x ± radius] × [y ± radius] (the reference query)."""
         return self.rows_in_box(x - radius, y - radius, x + radius, y + radius)
-
-    def lane_ids_in_box(self, x_min: float, y_min: float, x_max: float, y_max: float) -> np.ndarray:
-        return self.lane_ids[self.rows_in_box(x_min, y_min, x_max, y_max)]

@@ -190,7 +190,7 @@ def test_masked_inputs_zeroed_and_targets_original(model: SSLLanesNet) -> None:
                                                                       feats[~mask])
     assert torch.equal(batch.node_ctrs, ctrs) and torch.equal(batch.node_feats, feats)
 
-    got = task.loss(batch, out, model, mask)
+    got = task.loss(batch, out, mask)
     node = out["node_feat"][mask]
     target_seg, target_ctr = feats[mask], ctrs[mask]  # the original, non-zero values
     assert (target_seg.abs().sum(1) > 0).all()
@@ -201,12 +201,12 @@ def test_masked_inputs_zeroed_and_targets_original(model: SSLLanesNet) -> None:
     torch.testing.assert_close(got["pretext"], 0.7 * seg + 0.3 * ctr)
     metres = LaneMasking(128, ctr_units="metres").double()
     metres.load_state_dict(task.state_dict())
-    torch.testing.assert_close(metres.loss(batch, out, model, mask)["mask_ctr"],
+    torch.testing.assert_close(metres.loss(batch, out, mask)["mask_ctr"],
                                F.mse_loss(task.ctr(node), target_ctr))
     zero_target = F.mse_loss(task.seg(node), torch.zeros_like(target_seg))
     assert not torch.isclose(got["mask_seg"], zero_target)
     assert int(got["mask_num"]) == int(mask.sum())
-    none = task.loss(batch, out, model, torch.zeros_like(mask))
+    none = task.loss(batch, out, torch.zeros_like(mask))
     assert none["pretext"].item() == 0.0
 
 
@@ -229,7 +229,7 @@ def test_d2i_loss_by_hand(model: SSLLanesNet, kind: str) -> None:
     batch.node_d2i = d
     task = DistanceToIntersection(128, kind).double()
     out = model(batch)
-    got = task.loss(batch, out, model, None)
+    got = task.loss(batch, out, None)
     pred = task.head(out["node_feat"][1:4])
     if kind == "regression":
         want = F.mse_loss(pred.squeeze(-1), torch.tensor([1.0, 0.5, 0.0], dtype=torch.float64))
@@ -239,10 +239,10 @@ def test_d2i_loss_by_hand(model: SSLLanesNet, kind: str) -> None:
     torch.testing.assert_close(got["pretext"], want)
     assert int(got["d2i_num"]) == 3
     batch.node_d2i = torch.zeros(batch.num_nodes, dtype=torch.long)  # all intersection
-    assert task.loss(batch, out, model, None)["pretext"].item() == 0.0
+    assert task.loss(batch, out, None)["pretext"].item() == 0.0
     batch.node_d2i = None
     with pytest.raises(ValueError, match="node_d2i"):
-        task.loss(batch, out, model, None)
+        task.loss(batch, out, None)
 
 
 # ----------------------------------------------------------------------------- maneuver
@@ -257,7 +257,7 @@ def test_maneuver_loss_by_hand(model: SSLLanesNet) -> None:
     torch.testing.assert_close(weight, torch.tensor([2.5, 1.25, 5 / 6, 0.0, 0.625, 0.0]))
     for task in (ManeuverClassification(128), ManeuverClassification(128, weight)):
         task.double()
-        got = task.loss(batch, out, model, None)
+        got = task.loss(batch, out, None)
         agents = batch.agent_index[[0, 2, 3]]
         logits = task.head(out["actor_feat"][agents])
         labels = torch.tensor([2, 5, 0])
@@ -265,10 +265,10 @@ def test_maneuver_loss_by_hand(model: SSLLanesNet) -> None:
         torch.testing.assert_close(got["pretext"], F.cross_entropy(logits, labels, weight=w))
         assert int(got["maneuver_num"]) == 3
     batch.maneuver = torch.full((4,), -1)
-    assert task.loss(batch, out, model, None)["pretext"].item() == 0.0
+    assert task.loss(batch, out, None)["pretext"].item() == 0.0
     batch.maneuver = None
     with pytest.raises(ValueError, match="maneuver"):
-        task.loss(batch, out, model, None)
+        task.loss(batch, out, None)
     with pytest.raises(ValueError):
         inverse_frequency_weights(np.ones(5))
 
@@ -347,7 +347,7 @@ def test_success_focal_by_hand(model: SSLLanesNet) -> None:
     p = torch.sigmoid(z)
     want = (-(1 - p[1]) ** 2 * torch.log(p[1])
             - p[0] ** 2 * torch.log(1 - p[0]) - p[2] ** 2 * torch.log(1 - p[2])) / 1
-    got = task.loss(batch, out, model, None)
+    got = task.loss(batch, out, None)
     torch.testing.assert_close(got["pretext"], want)
     assert int(got["success_num_pos"]) == 1 and int(got["success_num_cand"]) == 3
     # negatives are pushed towards failure, the positive towards success
@@ -363,14 +363,14 @@ def test_success_without_positive_or_future(model: SSLLanesNet) -> None:
     task = SuccessClassification(128, 128).double()
     no_pos = collate([_hand_scene((0, 0), (80, 0), [(1, 0), (5, 0)])]).to("cpu", torch.float64)
     out = model(no_pos)
-    got = task.loss(no_pos, out, model, None)
+    got = task.loss(no_pos, out, None)
     z = task.logits(no_pos, out, torch.tensor([0, 1]))
     p = torch.sigmoid(z)
     torch.testing.assert_close(got["pretext"], -(p**2 * torch.log(1 - p)).sum())
     no_future = collate([_hand_scene((0, 0), (0, 0), [(1, 0), (5, 0)], last_valid=-1)])
     no_future = no_future.to("cpu", torch.float64)
     out = model(no_future)
-    got = task.loss(no_future, out, model, None)
+    got = task.loss(no_future, out, None)
     assert got["pretext"].item() == 0.0 and int(got["success_num_cand"]) == 0
     got["pretext"].backward()  # an empty selection still backpropagates (zero gradients)
 
@@ -416,7 +416,7 @@ def test_head_learns_on_frozen_backbone(params: Params) -> None:
     optimizer = torch.optim.Adam(task.parameters(), lr=1e-2)
     losses = []
     for _ in range(60):
-        loss = task.loss(batch, out, net, mask)["pretext"]
+        loss = task.loss(batch, out, mask)["pretext"]
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -448,12 +448,12 @@ def test_combined_tasks_are_each_tasks_own_loss(model: SSLLanesNet) -> None:
     mask = combined.node_mask(batch, torch.Generator().manual_seed(4))
     assert torch.equal(mask, singles["mask"].node_mask(batch, torch.Generator().manual_seed(4)))
     out = model(batch, mask)
-    terms, diagnostics = combined.loss_terms(batch, out, model, mask)
+    terms, diagnostics = combined.loss_terms(batch, out, mask)
     assert list(terms) == ["mask", "d2i", "maneuver", "success"]
     for name, task in singles.items():
-        torch.testing.assert_close(terms[name], task.loss(batch, out, model, mask)["pretext"])
+        torch.testing.assert_close(terms[name], task.loss(batch, out, mask)["pretext"])
     assert {"mask_seg", "d2i_num", "maneuver_acc", "success_num_pos"} <= set(diagnostics)
-    total = combined.loss(batch, out, model, mask)["pretext"]
+    total = combined.loss(batch, out, mask)["pretext"]
     torch.testing.assert_close(total, sum(terms.values()))
     with pytest.raises(ValueError):
         CombinedPretext([singles["mask"]])

@@ -223,7 +223,7 @@ def train_step_losses(model: SSLLanesNet, task: PretextTask | None, batch: Scene
                              batch.actor_future_valid, params.loss)  # float32 under autocast
     total = losses["total"] if world == 1 else _global_prediction_total(losses, params, world)
     if task is not None:
-        terms, diagnostics = task.loss_terms(batch, out, model, node_mask)
+        terms, diagnostics = task.loss_terms(batch, out, node_mask)
         losses.update(diagnostics)
         losses["pretext"] = torch.stack(list(terms.values())).sum()
         if len(terms) > 1:

@@ -20,7 +20,7 @@ class PretextTask(nn.Module, ABC):
     """One self-supervised task: its decoder head(s) and its loss on the model's outputs.
 
     Per step: `mask = task.node_mask(batch, gen)`; `out = model(batch, mask)`;
-    `task.loss(batch, out, model, mask)["pretext"]` is added to the prediction loss. Attached with
+    `task.loss(batch, out, mask)["pretext"]` is added to the prediction loss. Attached with
     `attach_pretext`, the task's parameters are optimised and checkpointed with the model but are
     not part of its inference weights.
     """
@@ -38,14 +38,14 @@ class PretextTask(nn.Module, ABC):
         return None
 
     @abstractmethod
-    def loss(self, batch: SceneBatch, out: dict[str, Tensor], model: SSLLanesNet,
+    def loss(self, batch: SceneBatch, out: dict[str, Tensor],
              node_mask: Tensor | None) -> dict[str, Tensor]:
         """{"pretext": scalar loss, plus detached diagnostics prefixed with the task name}."""
 
-    def loss_terms(self, batch: SceneBatch, out: dict[str, Tensor], model: SSLLanesNet,
+    def loss_terms(self, batch: SceneBatch, out: dict[str, Tensor],
                    node_mask: Tensor | None) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """({task name: its loss}, detached diagnostics): one term per task, for weighting."""
-        got = dict(self.loss(batch, out, model, node_mask))
+        got = dict(self.loss(batch, out, node_mask))
         return {self.name: got.pop("pretext")}, got
 
 

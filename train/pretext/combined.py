@@ -12,7 +12,6 @@ from torch import Tensor, nn
 from ssl_lanes.params import ModelConfig, Params
 
 from ..batch import SceneBatch
-from ..model import SSLLanesNet
 from .base import PretextTask, upcast
 
 
@@ -46,19 +45,19 @@ class CombinedPretext(PretextTask):
             return None
         return torch.stack(masks).any(0)
 
-    def loss_terms(self, batch: SceneBatch, out: dict[str, Tensor], model: SSLLanesNet,
+    def loss_terms(self, batch: SceneBatch, out: dict[str, Tensor],
                    node_mask: Tensor | None) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         terms: dict[str, Tensor] = {}
         diagnostics: dict[str, Tensor] = {}
         for task in self.tasks:
-            t, d = task.loss_terms(batch, out, model, node_mask)
+            t, d = task.loss_terms(batch, out, node_mask)
             terms.update(t)
             diagnostics.update(d)
         return terms, diagnostics
 
-    def loss(self, batch: SceneBatch, out: dict[str, Tensor], model: SSLLanesNet,
+    def loss(self, batch: SceneBatch, out: dict[str, Tensor],
              node_mask: Tensor | None) -> dict[str, Tensor]:
-        terms, diagnostics = self.loss_terms(batch, out, model, node_mask)
+        terms, diagnostics = self.loss_terms(batch, out, node_mask)
         return {"pretext": torch.stack(list(terms.values())).sum(), **diagnostics,
                 **{f"pretext_{n}": v.detach() for n, v in terms.items()}}
 

@@ -10,7 +10,6 @@ from torch import Tensor
 from ssl_lanes.params import ModelConfig, Params
 
 from ..batch import SceneBatch
-from ..model import SSLLanesNet
 from .base import PretextTask, decoder, masked_mean, upcast
 
 
@@ -48,7 +47,7 @@ class DistanceToIntersection(PretextTask):
         p = params.d2i
         return cls(model_config.n_map, p.loss, p.max_hops, p.head)
 
-    def loss(self, batch: SceneBatch, out: dict[str, Tensor], model: SSLLanesNet,
+    def loss(self, batch: SceneBatch, out: dict[str, Tensor],
              node_mask: Tensor | None) -> dict[str, Tensor]:
         if batch.node_d2i is None:
             raise ValueError("the d2i task needs batch.node_d2i")

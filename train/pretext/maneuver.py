@@ -12,7 +12,6 @@ from ssl_lanes.params import ModelConfig, Params
 from ssl_lanes.pipeline.types import Maneuver
 
 from ..batch import SceneBatch
-from ..model import SSLLanesNet
 from .base import PretextTask, decoder, upcast
 
 NUM_MANEUVERS = len(Maneuver)
@@ -50,7 +49,7 @@ class ManeuverClassification(PretextTask):
             weight = inverse_frequency_weights(class_counts)
         return cls(model_config.n_actor, weight, params.maneuver.head)
 
-    def loss(self, batch: SceneBatch, out: dict[str, Tensor], model: SSLLanesNet,
+    def loss(self, batch: SceneBatch, out: dict[str, Tensor],
              node_mask: Tensor | None) -> dict[str, Tensor]:
         if batch.maneuver is None:
             raise ValueError("the maneuver task needs batch.maneuver")

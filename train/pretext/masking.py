@@ -9,7 +9,6 @@ from torch import Tensor
 from ssl_lanes.params import ModelConfig, Params
 
 from ..batch import SceneBatch
-from ..model import SSLLanesNet
 from .base import PretextTask, decoder, masked_mean, upcast
 
 #: Metres per unit of the reconstructed centres in `ctr_units: range`: the half-width of the
@@ -79,7 +78,7 @@ class LaneMasking(PretextTask):
             raise ValueError("lane masking needs batch.node_lane (scenes without lane_idcs)")
         return group_mask(batch.node_lane, self.ratio, generator)
 
-    def loss(self, batch: SceneBatch, out: dict[str, Tensor], model: SSLLanesNet,
+    def loss(self, batch: SceneBatch, out: dict[str, Tensor],
              node_mask: Tensor | None) -> dict[str, Tensor]:
         if node_mask is None:
             raise ValueError("lane masking loss needs the node_mask the model was run with")

@@ -12,7 +12,6 @@ from ssl_lanes.params import ModelConfig, Params
 from ..batch import SceneBatch
 from ..layers import Att, Linear, pair_index
 from ..losses import focal_loss
-from ..model import SSLLanesNet
 from .base import PretextTask, decoder, upcast
 
 
@@ -82,7 +81,7 @@ class SuccessClassification(PretextTask):
             feat = att(feat, ctrs, out["actor_feat"], batch.actor_ctrs, pairs)
         return self.head(feat).squeeze(-1)
 
-    def loss(self, batch: SceneBatch, out: dict[str, Tensor], model: SSLLanesNet,
+    def loss(self, batch: SceneBatch, out: dict[str, Tensor],
              node_mask: Tensor | None) -> dict[str, Tensor]:
         cand, target = success_targets(batch, self.radius, self.epsilon, self.positives)
         logits = upcast(self.logits(batch, out, cand))
