@@ -150,19 +150,20 @@ def test_unrelated_param_does_not_rerun_preprocessing(project: Path) -> None:
 
 def test_pretrain_reruns_for_its_own_params_only(project: Path) -> None:
     """The mask-pretrained initialiser has its own section: a train, mask or pretext change never
-    retrains it; its own section does (and then train and evaluate, which depend on it)."""
+    retrains it; its own section does (`dvc status` lists the stages whose own inputs changed;
+    a repro then also re-runs what depends on their outputs)."""
     params = yaml.safe_load((project / "params.yaml").read_text())
     original = copy.deepcopy(params)
     for section, key, value in (("train", "lr", 0.002), ("mask", "ratio", 0.3),
                                 ("evaluate", "noise_sigma", 0.2)):
         params[section][key] = value
         (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-        want = {"evaluate"} if section == "evaluate" else {"train", "evaluate"}
+        want = {"evaluate"} if section == "evaluate" else {"train"}
         assert changed_stages(project) == want, (section, key)
         params = copy.deepcopy(original)
     params["pretrain"]["seed"] = 1
     (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    assert changed_stages(project) == {"pretrain", "train", "evaluate"}
+    assert changed_stages(project) == {"pretrain"}
 
 
 def test_final_recipe_and_combined_tasks_run_as_experiments(project: Path) -> None:

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from ssl_lanes.errors import DataError
-from ssl_lanes.params import EvaluateParams, PreprocessParams
+from ssl_lanes.params import EvaluateParams, ModelConfig, PreprocessParams
 from ssl_lanes.pipeline.preprocess.scene import to_scene
 from ssl_lanes.pipeline.preprocess.stage import preprocess_split
 from ssl_lanes.testing import random_scene
@@ -220,3 +220,22 @@ def test_run_evaluate_on_preprocessed_shards(dataset_root: Path, tmp_path: Path)
     assert result.figure_path.read_bytes().startswith(PNG_MAGIC)
     with pytest.raises(DataError, match="futures"):
         run_evaluate(model_path, shards / "test", EvaluateParams(out=str(tmp_path / "test")))
+
+
+def test_model_sizes_come_from_its_config(scenes: list[dict], tmp_path: Path) -> None:
+    """3 modes: K = 1 and 3, a (3, 30, 2) forecasts column; a horizon unlike the data's is a
+    one-line error, not a shape crash."""
+    torch.manual_seed(0)
+    small = SSLLanesNet(ModelConfig(num_mods=3)).eval()
+    result = evaluate(small, scenes, EvaluateParams(out=str(tmp_path / "m3"), batch_size=4,
+                                                    figure_scenes=1))
+    assert {"minFDE_1", "minFDE_3", "MR_3", "cv_minFDE_3"} <= set(result.metrics)
+    assert not any(k.endswith("_6") for k in result.metrics)
+    assert set(result.metrics["by_city"]["MIA"]) == {"minADE_3", "minFDE_3", "MR_3", "num_scenes"}
+    table = pq.read_table(result.forecasts_path)
+    assert table.schema.field("modes").type.list_size == 3 * 30 * 2
+    assert table.schema.field("probabilities").type.list_size == 3
+    long = SSLLanesNet(ModelConfig(num_preds=60)).eval()
+    with pytest.raises(ValueError, match="60"):
+        evaluate(long, scenes, EvaluateParams(out=str(tmp_path / "h60"), batch_size=4))
+    assert not (tmp_path / "h60" / "forecasts.parquet").exists()

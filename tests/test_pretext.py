@@ -513,3 +513,14 @@ def test_pretext_list_from_params_yaml(tmp_path) -> None:
         path.write_text(f"pretext: {bad}\n")
         with pytest.raises(ConfigError, match="pretext"):
             load_params(path)
+
+
+def test_a_horizon_unlike_the_shards_is_a_config_error() -> None:
+    from ssl_lanes.params import ModelConfig
+    from ssl_lanes.train.trainer import train_step_losses
+
+    params = Params(model=ModelConfig(num_preds=60))
+    net = SSLLanesNet(params.model).double()
+    with pytest.raises(ConfigError, match="num_preds is 60 but the shards hold 30"):
+        train_step_losses(net, None, _toy_batch().to("cpu", torch.float64), params,
+                          torch.Generator().manual_seed(0))

@@ -21,10 +21,10 @@ job — `run_evaluate` reads the shards through `ShardDataset.for_evaluation`, w
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import pyarrow as pa
@@ -32,7 +32,7 @@ import pyarrow.parquet as pq
 import torch
 
 from ssl_lanes.errors import DataError
-from ssl_lanes.files import atomic_write_json, output_lock
+from ssl_lanes.files import atomic_write, atomic_write_json, output_lock
 from ssl_lanes.params import EvaluateParams
 
 from ..pipeline.maneuvers import CLASS_NAMES, read_labels
@@ -44,25 +44,38 @@ from .model import SSLLanesNet
 from .predict import Forecasts, forecast, inference_param_count, load_model
 
 FORECASTS_VERSION = "1"
-NUM_MODES, HORIZON = 6, 30
-FORECASTS_SCHEMA = pa.schema(
-    [
-        pa.field("seq_id", pa.int64(), nullable=False),
-        pa.field("city", pa.string(), nullable=False),
-        pa.field("orig", pa.list_(pa.float64(), 2), nullable=False),
-        pa.field("theta", pa.float64(), nullable=False),
-        # (6, 30, 2) row-major, world frame, modes sorted by descending probability
-        pa.field("modes", pa.list_(pa.float32(), NUM_MODES * HORIZON * 2), nullable=False),
-        pa.field("probabilities", pa.list_(pa.float32(), NUM_MODES), nullable=False),
-        # (30, 2) world frame, NaN where gt_valid is False
-        pa.field("gt", pa.list_(pa.float32(), HORIZON * 2), nullable=False),
-        pa.field("gt_valid", pa.list_(pa.bool_(), HORIZON), nullable=False),
-    ],
-    metadata={"ssl_lanes.forecasts_version": FORECASTS_VERSION, "ssl_lanes.frame": "world"},
-)
-KS = (1, 6)
-#: Per-scene metrics broken down by city and by maneuver class in metrics.json.
-BREAKDOWN_METRICS = ("minADE_6", "minFDE_6", "MR_6")
+
+
+def forecasts_schema(num_modes: int = 6, horizon: int = 30) -> pa.Schema:
+    """The forecasts file of a model with `num_modes` modes over `horizon` future steps."""
+    return pa.schema(
+        [
+            pa.field("seq_id", pa.int64(), nullable=False),
+            pa.field("city", pa.string(), nullable=False),
+            pa.field("orig", pa.list_(pa.float64(), 2), nullable=False),
+            pa.field("theta", pa.float64(), nullable=False),
+            # (modes, horizon, 2) row-major, world frame, modes by descending probability
+            pa.field("modes", pa.list_(pa.float32(), num_modes * horizon * 2), nullable=False),
+            pa.field("probabilities", pa.list_(pa.float32(), num_modes), nullable=False),
+            # (horizon, 2) world frame, NaN where gt_valid is False
+            pa.field("gt", pa.list_(pa.float32(), horizon * 2), nullable=False),
+            pa.field("gt_valid", pa.list_(pa.bool_(), horizon), nullable=False),
+        ],
+        metadata={"ssl_lanes.forecasts_version": FORECASTS_VERSION, "ssl_lanes.frame": "world"},
+    )
+
+
+#: The Argoverse v1 model's file: 6 modes, 30 steps.
+FORECASTS_SCHEMA = forecasts_schema()
+
+
+def metric_ks(num_modes: int) -> tuple[int, ...]:
+    """The K of the metrics: 1 and 6 (the Argoverse benchmark's), or 1 and every mode when the
+    model has fewer than 6."""
+    return (1,) if num_modes == 1 else (1, min(6, num_modes))
+
+#: Per-scene metrics (at the largest K) broken down by city and by maneuver class.
+BREAKDOWN_METRICS = ("minADE", "minFDE", "MR")
 
 
 def breakdown(per_scene: dict[str, np.ndarray], group: np.ndarray, names: list[str],
@@ -121,7 +134,7 @@ def batch_scenes(batch: SceneBatch, count: int) -> list[dict]:
 
 
 def forecasts_table(fc: Forecasts, gt: np.ndarray, gt_valid: np.ndarray) -> pa.Table:
-    """Rows of `forecasts.parquet`: `fc` plus scene-frame ground truth gt (B, 30, 2)."""
+    """Rows of `forecasts.parquet`: `fc` plus scene-frame ground truth gt (B, T, 2)."""
     b = len(fc)
     world = scene_to_world(gt, fc.orig[:, None], fc.theta[:, None])
     gt_world = np.where(gt_valid[..., None], world, np.nan)
@@ -137,11 +150,7 @@ def forecasts_table(fc: Forecasts, gt: np.ndarray, gt_valid: np.ndarray) -> pa.T
         fixed(fc.modes_world.astype(np.float32), pa.float32()),
         fixed(fc.probabilities.astype(np.float32), pa.float32()),
         fixed(gt_world.astype(np.float32), pa.float32()), fixed(gt_valid, pa.bool_()),
-    ], schema=FORECASTS_SCHEMA)
-
-
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    ], schema=forecasts_schema(fc.modes.shape[1], fc.modes.shape[2]))
 
 
 def evaluate(model: SSLLanesNet, data: Iterable[SceneBatch | dict], params: EvaluateParams,
@@ -154,52 +163,58 @@ def evaluate(model: SSLLanesNet, data: Iterable[SceneBatch | dict], params: Eval
     out = Path(params.out)
     out.mkdir(parents=True, exist_ok=True)
     metrics_path, forecasts_path = out / "metrics.json", out / "forecasts.parquet"
+    cfg = model.config
+    ks = metric_ks(cfg.num_mods)
     values: dict[str, list[np.ndarray]] = {}
     cities: list[str] = []
     maneuvers: list[np.ndarray] = []
-    excluded = 0
+    excluded = [0]
     fig_scenes: list[dict] = []
     fig_fc: list[Forecasts] = []
-    tmp = _tmp(forecasts_path)
-    writer = pq.ParquetWriter(tmp, FORECASTS_SCHEMA, compression="zstd", compression_level=9,
-                              use_dictionary=False)
-    try:
-        for batch, scenes in _batches(data, params.batch_size, model.config.num_scales):
-            batch = batch.to("cpu")
-            if batch.actor_future is None or batch.actor_future_valid is None:
-                raise ValueError("evaluate needs scenes with futures (train/val split)")
-            fc = forecast(model, batch, device)
-            agent = batch.agent_index
-            gt = batch.actor_future[agent].double().numpy()
-            gt_valid = batch.actor_future_valid[agent].numpy()
-            writer.write_table(forecasts_table(fc, gt, gt_valid), row_group_size=len(fc))
 
-            full = gt_valid.all(1)
-            excluded += int((~full).sum())
-            if batch.city is not None:
-                cities += [c for c, f in zip(batch.city, full.tolist(), strict=True) if f]
-            if batch.maneuver is not None:
-                maneuvers.append(batch.maneuver.numpy()[full])
-            feats = batch.actor_feats[agent].transpose(1, 2).double().numpy()
-            cv = constant_velocity(feats, batch.actor_ctrs[agent].double().numpy())
-            for prefix, pred, prob in (("", fc.modes, fc.probabilities),
-                                       ("cv_", cv, np.ones(cv.shape[:2]))):
-                for k in KS:
-                    per_scene = scenario_metrics(pred[full].astype(np.float64),
-                                                 prob[full].astype(np.float64), gt[full], k)
-                    for name, v in per_scene.items():
-                        values.setdefault(f"{prefix}{name}_{k}", []).append(v)
+    def score(f: BinaryIO) -> None:
+        writer = pq.ParquetWriter(f, forecasts_schema(cfg.num_mods, cfg.num_preds),
+                                  compression="zstd", compression_level=9, use_dictionary=False)
+        try:
+            for batch, scenes in _batches(data, params.batch_size, cfg.num_scales):
+                batch = batch.to("cpu")
+                if batch.actor_future is None or batch.actor_future_valid is None:
+                    raise ValueError("evaluate needs scenes with futures (train/val split)")
+                if batch.actor_future.shape[1] != cfg.num_preds:
+                    raise ValueError(f"the scenes hold {batch.actor_future.shape[1]} future steps "
+                                     f"but the model predicts {cfg.num_preds} (model.num_preds)")
+                fc = forecast(model, batch, device)
+                agent = batch.agent_index
+                gt = batch.actor_future[agent].double().numpy()
+                gt_valid = batch.actor_future_valid[agent].numpy()
+                writer.write_table(forecasts_table(fc, gt, gt_valid), row_group_size=len(fc))
 
-            need = params.figure_scenes - len(fig_scenes)
-            if need > 0:
-                fig_scenes += scenes[:need] if scenes is not None else batch_scenes(batch, need)
-                fig_fc.append(fc.subset(slice(0, need)))
-    except BaseException:
-        writer.close()
-        tmp.unlink(missing_ok=True)
-        raise
-    writer.close()
-    os.replace(tmp, forecasts_path)
+                full = gt_valid.all(1)
+                excluded[0] += int((~full).sum())
+                if batch.city is not None:
+                    cities.extend(c for c, f in zip(batch.city, full.tolist(), strict=True) if f)
+                if batch.maneuver is not None:
+                    maneuvers.append(batch.maneuver.numpy()[full])
+                feats = batch.actor_feats[agent].transpose(1, 2).double().numpy()
+                cv = constant_velocity(feats, batch.actor_ctrs[agent].double().numpy(),
+                                       horizon=cfg.num_preds)
+                for prefix, pred, prob in (("", fc.modes, fc.probabilities),
+                                           ("cv_", cv, np.ones(cv.shape[:2]))):
+                    for k in ks:
+                        per_scene = scenario_metrics(pred[full].astype(np.float64),
+                                                     prob[full].astype(np.float64), gt[full], k)
+                        for name, v in per_scene.items():
+                            values.setdefault(f"{prefix}{name}_{k}", []).append(v)
+
+                need = params.figure_scenes - len(fig_scenes)
+                if need > 0:
+                    fig_scenes.extend(scenes[:need] if scenes is not None
+                                      else batch_scenes(batch, need))
+                    fig_fc.append(fc.subset(slice(0, need)))
+        finally:
+            writer.close()
+
+    atomic_write(forecasts_path, score)
 
     num_scenes = sum(v.shape[0] for v in values.get("minFDE_1", []))
     if num_scenes == 0:
@@ -207,8 +222,9 @@ def evaluate(model: SSLLanesNet, data: Iterable[SceneBatch | dict], params: Eval
     metrics: dict[str, float | int] = {k: float(np.concatenate(v).mean())
                                        for k, v in values.items()}
     metrics.update(param_count=inference_param_count(model), num_scenes=num_scenes,
-                   num_scenes_excluded=excluded)
-    per_scene = {k: np.concatenate(values[k]) for k in BREAKDOWN_METRICS}
+                   num_scenes_excluded=excluded[0])
+    per_scene = {f"{m}_{ks[-1]}": np.concatenate(values[f"{m}_{ks[-1]}"])
+                 for m in BREAKDOWN_METRICS}
     if len(cities) == num_scenes:
         metrics["by_city"] = breakdown(per_scene, np.array(cities), sorted(set(cities)))
     if maneuvers:

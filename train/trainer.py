@@ -219,6 +219,9 @@ def train_step_losses(model: SSLLanesNet, task: PretextTask | None, batch: Scene
     """
     node_mask = task.node_mask(batch, generator) if task is not None else None
     out = model(batch, node_mask)
+    if out["reg"].shape[2] != batch.actor_future.shape[1]:
+        raise ConfigError(f"model.num_preds is {out['reg'].shape[2]} but the shards hold "
+                          f"{batch.actor_future.shape[1]} future steps")
     losses = prediction_loss(out["reg"].float(), out["cls"].float(), batch.actor_future,
                              batch.actor_future_valid, params.loss)  # float32 under autocast
     total = losses["total"] if world == 1 else _global_prediction_total(losses, params, world)
