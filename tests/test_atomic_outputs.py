@@ -285,3 +285,49 @@ def test_train_and_evaluate_take_their_outputs_lock(tmp_path: Path) -> None:
         run_evaluate(tmp_path / "no-model.pt", tmp_path / "no-shards",
                      EvaluateParams(out=str(tmp_path / "eval")))
     assert sorted(p.name for p in tmp_path.iterdir()) == [".eval.lock", "train"]
+
+
+@pytest.mark.slow
+def test_train_killed_at_random_moments(root: Path, tmp_path: Path) -> None:
+    """Killed anywhere, train leaves a loadable checkpoint (or none) and a complete model.pt (or
+    none); the runs after the kills resume, leave no debris, and end with the weights of an
+    uninterrupted run."""
+    import torch
+    import yaml
+
+    from ssl_lanes.train.predict import load_model
+
+    shards = tmp_path / "shards"
+    assert cli(["preprocess", "--split", "train", "val", "--root", str(root), "--out",
+                str(shards), "--workers", "1"]).returncode == 0
+
+    def args(out: Path) -> list[str]:
+        cfg = tmp_path / f"{out.name}.yaml"
+        cfg.write_text(yaml.safe_dump({
+            "preprocess": {"out": str(shards)}, "maneuvers": {"out": str(tmp_path / "none")},
+            "pretrain": {"out": str(tmp_path / "none")},
+            "train": {"out": str(out), "steps": 12, "batch_size": 4, "checkpoint_every": 1,
+                      "log_every": 1, "num_workers": 0, "threads": 1}}))
+        return ["--params", str(cfg), "train", "--results", str(tmp_path / f"{out.name}-live")]
+
+    start = time.monotonic()
+    assert cli(args(tmp_path / "straight")).returncode == 0
+    duration = time.monotonic() - start
+    out = tmp_path / "killed"
+    rng = random.Random("kill-train")
+    for _ in range(3):
+        proc = cli(args(out), wait=False)
+        time.sleep(rng.uniform(0.3, 0.9) * duration)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        ckpt = out / "checkpoints" / "last.pt"
+        if ckpt.exists():
+            assert torch.load(ckpt, weights_only=True)["step"] >= 1
+        if (out / "model.pt").exists():
+            load_model(out / "model.pt")
+    final = cli(args(out))
+    assert final.returncode == 0, final.stderr
+    assert debris(out / "model.pt") == [] and debris(out / "checkpoints" / "last.pt") == []
+    want, got = load_model(tmp_path / "straight" / "model.pt"), load_model(out / "model.pt")
+    for (name, a), b in zip(want.state_dict().items(), got.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
