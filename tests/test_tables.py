@@ -1,0 +1,443 @@
+"""The table machinery: spec files, params overrides as DVC applies them, the paired Δ, rendering
+from a `dvc exp show --json` document, and (slow) a whole table run as DVC experiments.
+
+`tests/data/exp_show_pretext.json` is the `dvc exp show --json` output of a real
+`ssl-lanes table run pretext --seeds 2 -S synth.profile=tiny -S train.steps=8 -S
+train.batch_size=8 -S train.num_workers=0 -S evaluate.batch_size=8 -S evaluate.figure_scenes=1`
+(plus one unrelated experiment, `timing`), with each experiment's `deps`, `outs` and
+non-evaluate metrics removed to keep it small.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import io
+import json
+import math
+import os
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from scipy import stats
+
+from ssl_lanes import tables
+from ssl_lanes.cli import main
+from ssl_lanes.errors import ConfigError
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the backport (a test extra)
+    import tomli as tomllib
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURE = Path(__file__).parent / "data" / "exp_show_pretext.json"
+FIXTURE_EXTRAS = ("synth.profile=tiny", "train.steps=8", "train.batch_size=8",
+                  "train.num_workers=0", "evaluate.batch_size=8", "evaluate.figure_scenes=1")
+SPECS = tables.list_specs(REPO / "tables")
+DATA_STAGES = {"synth", "preprocess@train", "preprocess@val", "preprocess@test"}
+
+
+def fixture_doc() -> list:
+    return json.loads(FIXTURE.read_text())
+
+
+def fixture_metrics(doc: list) -> dict[str, dict[str, float]]:
+    """Experiment name → evaluate metrics, read straight from the document (no tables code)."""
+    out = {}
+    for entry in doc:
+        for exp in entry.get("experiments") or []:
+            rev = exp["revs"][0]
+            out[rev["name"]] = rev["data"]["metrics"]["results/evaluate/metrics.json"]["data"]
+    return out
+
+
+def read_csv(text: str) -> list[dict[str, str]]:
+    return list(csv.DictReader(io.StringIO(text)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Specs
+
+
+def test_every_table_the_paper_has_is_specified() -> None:
+    assert {s.name for s in SPECS} == {"pretext", "masking", "d2i", "analysis", "combined"}
+    counts = {s.name: len(s.rows) for s in SPECS}
+    assert counts == {"pretext": 6, "masking": 4, "d2i": 2, "analysis": 24, "combined": 5}
+
+
+@pytest.mark.parametrize("spec,row", [(s, r) for s in SPECS for r in s.rows],
+                         ids=[f"{s.name}-{r.name}" for s in SPECS for r in s.rows])
+def test_row_overrides_are_valid_params(spec: tables.TableSpec, row: tables.Row) -> None:
+    """Every override names an existing key, parses, and passes the typed params' checks."""
+    base = tables.read_params_file(REPO / "params.yaml")
+    applied = tables.apply_overrides(base, ["train.seed=1", *row.overrides], str(spec.path))
+    def at(key: str) -> object:
+        node = applied
+        for part in key.split("."):
+            node = node[part]
+        return node
+
+    for text in row.overrides:
+        key, _, value = text.partition("=")
+        ref = re.fullmatch(r"\$\{([\w.]+)\}", value)  # an interpolation: the other key's value
+        assert at(key) == (at(ref.group(1)) if ref else yaml.safe_load(value)), text
+    assert applied["train"]["seed"] == 1
+
+
+def test_paper_numbers_are_stored_as_printed() -> None:
+    """MR as the paper prints it (percent), distances in metres; the paper's baseline is the
+    one without the terminal loss, and the Δ reference of the pretext table is ours with it."""
+    for spec in SPECS:
+        for row in spec.rows:
+            for metric, value in row.paper.items():
+                if metric in spec.percent:
+                    assert 1.0 < value < 100.0, (spec.name, row.name, metric)
+                else:
+                    assert 0.0 < value < 5.0, (spec.name, row.name, metric)
+    pretext = tables.find_spec("pretext", REPO / "tables")
+    base = pretext.row("baseline")
+    assert base.overrides == ("loss.terminal_weight=0",)
+    assert base.paper == {"minADE_1": 1.42, "minFDE_1": 3.18, "MR_1": 51.35, "minADE_6": 0.73,
+                          "minFDE_6": 1.12, "MR_6": 11.07}
+    assert pretext.reference == "baseline-terminal"
+    assert pretext.row("baseline-terminal").overrides == ("loss.terminal_weight=1",)
+    assert not pretext.row("baseline-terminal").paper
+    analysis = tables.find_spec("analysis", REPO / "tables")
+    for row in analysis.rows:  # each "ours" row against its own setting's baseline
+        if row.name.endswith("-ours"):
+            assert analysis.reference_of(row) == row.name.replace("-ours", "-baseline")
+
+
+def _write_spec(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "t.yaml"
+    path.write_text(text)
+    return path
+
+
+GOOD = """title: T
+description: d
+metrics: [minFDE_6, MR_6]
+percent: [MR_6]
+reference: a
+rows:
+  - {name: a, set: [pretext=mask]}
+  - {name: b, set: [pretext=d2i], paper: {MR_6: 9.1}}
+"""
+
+
+@pytest.mark.parametrize("edit,message", [
+    (("title: T", "title: T\ncolour: red"), "unknown key(s) colour"),
+    (("reference: a", "reference: z"), "reference 'z' is not a row"),
+    (("reference: a\n", ""), "name a reference row"),
+    (("[pretext=d2i]", "[pretext]"), "'pretext' is not a key=value override"),
+    (("[pretext=d2i]", "[train.seed=3]"), "sets train.seed"),
+    (("name: b", "name: a"), "row names must be distinct"),
+    (("{MR_6: 9.1}", "{MR_1: 9.1}"), "paper must map table metrics"),
+    (("name: b", "name: B_b"), "name must be lower-case"),
+    (("percent: [MR_6]", "percent: [MR_1]"), "include every percent metric"),
+    (("rows:", "rows: [\n"), "not valid YAML"),
+])
+def test_bad_spec_is_one_error_naming_the_file(tmp_path: Path, edit: tuple[str, str],
+                                               message: str) -> None:
+    assert tables.load_spec(_write_spec(tmp_path, GOOD)).rows[1].paper == {"MR_6": 9.1}
+    path = _write_spec(tmp_path, GOOD.replace(*edit, 1))
+    with pytest.raises(ConfigError) as err:
+        tables.load_spec(path)
+    assert str(err.value).startswith(str(path)) and message in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_override_of_a_missing_key_or_bad_value_is_named() -> None:
+    base = tables.read_params_file(REPO / "params.yaml")
+    with pytest.raises(ConfigError, match=r"row x: -S train\.nosuch=1: params\.yaml has no key"):
+        tables.apply_overrides(base, ["train.nosuch=1"], "row x")
+    with pytest.raises(ConfigError, match=r"row x: .*mask"):
+        tables.apply_overrides(base, ["mask.mode=sideways"], "row x")
+    with pytest.raises(ConfigError, match=r"row x: -S pretext=\[mask: "):
+        tables.apply_overrides(base, ["pretext=[mask"], "row x")
+
+
+def test_extra_override_may_not_redefine_a_row(tmp_path: Path) -> None:
+    spec = tables.load_spec(_write_spec(tmp_path, GOOD))
+    base = tables.read_params_file(REPO / "params.yaml")
+    with pytest.raises(ConfigError, match="row a sets pretext itself"):
+        tables.plan_table(spec, 1, ["pretext=success"], base)
+    with pytest.raises(ConfigError, match="use --seeds"):
+        tables.plan_table(spec, 1, ["train.seed=4"], base)
+    planned = tables.plan_table(spec, 2, ["train.steps=5"], base)
+    assert [p.name for p in planned] == ["t-a-s0", "t-b-s0", "t-a-s1", "t-b-s1"]
+    assert planned[3].overrides == ("train.seed=1", "pretext=d2i", "train.steps=5")
+    assert planned[3].params["train"]["steps"] == 5 and planned[3].params["pretext"] == "d2i"
+    # An interpolation in a row resolves after every override, extras included.
+    analysis = tables.find_spec("analysis", REPO / "tables")
+    ours = tables.plan_table(analysis, 1, ["train.steps=7"], base)[1]
+    assert ours.name == "analysis-limited-ours-s0" and ours.params["pretrain"]["steps"] == 7
+
+
+def test_table_list_and_errors_through_the_cli(capsys: pytest.CaptureFixture[str],
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(REPO)
+    assert main(["table", "list"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == len(SPECS)
+    assert any(re.fullmatch(r"pretext\s+6 rows\s+.*Table 2\)", line) for line in lines), lines
+    assert main(["table", "show", "nosuch"]) == 2
+    err = capsys.readouterr()
+    assert err.out == "" and err.err.count("\n") == 1 and "tables/nosuch.yaml" in err.err
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics
+
+
+def test_paired_delta_against_a_hand_computation() -> None:
+    row = {0: 1.0, 1: 1.5, 2: 0.9}
+    ref = {0: 1.2, 1: 1.4, 2: 1.3, 3: 9.9}  # seed 3 has no partner: not used
+    d = tables.paired_delta(row, ref)
+    assert d is not None and d.n == 3
+    # differences −0.2, +0.1, −0.4: mean −1/6, sample sd √(0.38/6), t(0.975, 2) = 4.302652729...
+    mean, sd = -1 / 6, math.sqrt(0.38 / 6)
+    half = 4.302652729749464 * sd / math.sqrt(3)
+    assert d.mean == pytest.approx(mean, rel=1e-12)
+    assert d.lo == pytest.approx(mean - half, rel=1e-9)
+    assert d.hi == pytest.approx(mean + half, rel=1e-9)
+    assert (d.lo, d.hi) == pytest.approx((-0.7918276, 0.4584943), abs=1e-7)
+    ci = stats.ttest_rel([1.0, 1.5, 0.9], [1.2, 1.4, 1.3]).confidence_interval(0.95)
+    assert (d.lo, d.hi) == pytest.approx((ci.low, ci.high), rel=1e-9)
+    one = tables.paired_delta({0: 2.0}, {0: 1.5, 1: 3.0})
+    assert one == tables.Delta(1, 0.5, None, None)
+    assert tables.paired_delta({1: 2.0}, {0: 1.0}) is None
+
+
+# ---------------------------------------------------------------------------------------------
+# Rendering from a captured `dvc exp show --json`
+
+
+def test_csv_numbers_equal_the_json() -> None:
+    doc = fixture_doc()
+    spec = tables.find_spec("pretext", REPO / "tables")
+    metrics = fixture_metrics(doc)
+    rows = read_csv(tables.render_table(spec, doc, "csv"))
+    assert [r["row"] for r in rows] == [r.name for r in spec.rows]
+    for line in rows:
+        row = spec.row(line["row"])
+        assert line["seeds"] == "2" and line["missing_seeds"] == ""
+        for m in spec.metrics:
+            scale = 100.0 if m.startswith("MR_") else 1.0
+            vals = [scale * metrics[f"pretext-{row.name}-s{s}"][m] for s in (0, 1)]
+            col = f"{m}_pct" if m.startswith("MR_") else m
+            assert float(line[f"{col}_mean"]) == pytest.approx(statistics.fmean(vals), rel=1e-12)
+            assert float(line[f"{col}_std"]) == pytest.approx(statistics.stdev(vals), rel=1e-9,
+                                                              abs=1e-12)
+            assert line[f"{col}_paper"] == ("" if m not in row.paper else repr(row.paper[m]))
+            if row.name == "baseline-terminal":
+                assert line["reference"] == "" and line[f"{col}_delta"] == ""
+                continue
+            refs = [scale * metrics[f"pretext-baseline-terminal-s{s}"][m] for s in (0, 1)]
+            diffs = [a - b for a, b in zip(vals, refs, strict=True)]
+            assert float(line[f"{col}_delta"]) == pytest.approx(statistics.fmean(diffs),
+                                                                rel=1e-9, abs=1e-12)
+            half = stats.t.ppf(0.975, 1) * statistics.stdev(diffs) / math.sqrt(2)
+            assert float(line[f"{col}_delta_hi"]) == pytest.approx(
+                statistics.fmean(diffs) + half, rel=1e-9, abs=1e-9)
+
+
+def test_markdown_header_cells_and_determinism() -> None:
+    doc = fixture_doc()
+    spec = tables.find_spec("pretext", REPO / "tables")
+    text = tables.render_table(spec, doc, "md")
+    assert text == tables.render_table(spec, fixture_doc(), "md")
+    assert "- Dataset: synthetic (profile tiny, seed 0, train/val/test sequences " \
+           "preset/preset/preset)" in text
+    assert "- Training steps: 8; batch: 8" in text
+    assert f"- Git revision: {doc[1]['rev'][:7]} (master)" in text
+    assert "- Seeds: 2 (train.seed 0, 1)" in text
+    m = fixture_metrics(doc)
+    a, b = m["pretext-mask-s0"]["minFDE_6"], m["pretext-mask-s1"]["minFDE_6"]
+    cell = f"{(a + b) / 2:.3f} ± {statistics.stdev([a, b]):.3f} | 1.02 |"
+    line = next(x for x in text.splitlines() if x.startswith("| Lane masking |"))
+    assert cell in line and line.startswith("| Lane masking | 2/2 |")
+    assert "| Baseline with terminal loss (our default) (reference) | 2/2 |" in text
+    mr = 100 * (m["pretext-baseline-s0"]["MR_6"] + m["pretext-baseline-s1"]["MR_6"]) / 2
+    assert f"| {mr:.2f} ± " in next(x for x in text.splitlines() if "the paper's baseline" in x)
+
+
+def _drop(doc: list, name: str) -> list:
+    doc = copy.deepcopy(doc)
+    doc[1]["experiments"] = [x for x in doc[1]["experiments"] if x["revs"][0]["name"] != name]
+    return doc
+
+
+def test_missing_and_stale_seeds_are_reported() -> None:
+    spec = tables.find_spec("pretext", REPO / "tables")
+    doc = _drop(fixture_doc(), "pretext-mask-s1")
+    rows = {r["row"]: r for r in read_csv(tables.render_table(spec, doc, "csv"))}
+    assert rows["mask"]["seeds"] == "1" and rows["mask"]["missing_seeds"] == "1"
+    assert rows["mask"]["minFDE_6_delta"] != "" and rows["mask"]["minFDE_6_delta_lo"] == ""
+    assert rows["d2i"]["missing_seeds"] == ""
+    md = tables.render_table(spec, doc, "md")
+    assert "| Lane masking | 1/2 (missing s1) |" in md
+    # An experiment whose params no longer carry its row's overrides is left out, and said so.
+    doc = fixture_doc()
+    for x in doc[1]["experiments"]:
+        if x["revs"][0]["name"] == "pretext-d2i-s0":
+            x["revs"][0]["data"]["params"]["params.yaml"]["data"]["pretext"] = "mask"
+    md = tables.render_table(spec, doc, "md")
+    assert "| Distance to intersection | 1/2 (missing s0) |" in md
+    assert "- Distance to intersection: experiment(s) for seed(s) 0 have params that differ" in md
+    with pytest.raises(ConfigError, match="no finished experiment of table d2i"):
+        tables.render_table(tables.find_spec("d2i", REPO / "tables"), fixture_doc(), "md")
+
+
+def test_runs_already_present_with_the_same_params_are_not_rerun() -> None:
+    doc = fixture_doc()
+    spec = tables.find_spec("pretext", REPO / "tables")
+    head = doc[1]["rev"]
+    base = doc[1]["data"]["params"]["params.yaml"]["data"]  # the baseline commit's params.yaml
+    existing = tables.parse_exp_show(doc)
+    assert "timing" in existing and existing["pretext-mask-s1"].baseline == head
+    same = tables.plan_table(spec, 2, FIXTURE_EXTRAS, base, validate=False)
+    assert tables.pending(same, existing, head) == ([], [])
+    more = tables.plan_table(spec, 3, FIXTURE_EXTRAS, base, validate=False)
+    todo, replace = tables.pending(more, existing, head)
+    assert [p.name for p in todo] == [f"pretext-{r.name}-s2" for r in spec.rows] and not replace
+    other = tables.plan_table(spec, 2, [*FIXTURE_EXTRAS[:1], "train.steps=9",
+                                        *FIXTURE_EXTRAS[2:]], base, validate=False)
+    todo, replace = tables.pending(other, existing, head)
+    assert len(todo) == 12 and sorted(replace) == sorted(p.name for p in other)
+    todo, replace = tables.pending(same, existing, "0" * 40)  # another commit's experiments
+    assert len(todo) == 12 and not replace
+
+
+def test_stage_lines_of_dvc_output() -> None:
+    log = ("Stage 'synth' is cached - skipping run, checking out outputs\n"
+           "Stage 'preprocess@val' didn't change, skipping\n"
+           "Running stage 'train':\n> ssl-lanes train\nRunning stage 'evaluate':\n")
+    assert tables.stages_in_log(log) == (["train", "evaluate"], ["synth", "preprocess@val"])
+
+
+# ---------------------------------------------------------------------------------------------
+# End to end: a table run as DVC experiments in a temporary copy of the project
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    env.update(GIT_AUTHOR_NAME="t", GIT_AUTHOR_EMAIL="t@example.invalid", GIT_COMMITTER_NAME="t",
+               GIT_COMMITTER_EMAIL="t@example.invalid", DVC_NO_ANALYTICS="1")
+    return env
+
+
+def _run(cwd: Path, *cmd: str, timeout: float = 1800) -> str:
+    res = subprocess.run(cmd, cwd=cwd, env=_env(), capture_output=True, text=True,
+                         timeout=timeout)
+    assert res.returncode == 0, f"{' '.join(cmd)} failed:\n{res.stdout}\n{res.stderr}"
+    return res.stdout
+
+
+#: Every row of a table run on the tiny synthetic profile with a short schedule.
+E2E_EXTRAS = ("synth.profile=tiny", "train.steps=8", "train.batch_size=2", "train.num_workers=0",
+              "evaluate.batch_size=10", "evaluate.figure_scenes=1")
+
+
+def _progress(out: str) -> list[tuple[str, list[str], list[str]]]:
+    """(experiment, stages run, stages from cache) of each `finished` line of a table run."""
+    lines = re.findall(r"finished \d+/\d+ (\S+) in \S+ \(ran: ([^;]*); from cache: ([^)]*)\)",
+                       out)
+    return [(n, [s for s in ran.split(", ") if s != "-"],
+             [s for s in cached.split(", ") if s != "-"]) for n, ran, cached in lines]
+
+
+@pytest.fixture(scope="module")
+def table_project(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, float]:
+    """A git + DVC copy of the project (its params.yaml as is) after
+    `ssl-lanes table run pretext --seeds 2 -S <E2E_EXTRAS>`: (path, stdout, seconds)."""
+    if shutil.which("git") is None:
+        pytest.skip("git is needed for DVC")
+    path = tmp_path_factory.mktemp("tables") / "project"
+    path.mkdir()
+    for name in ("dvc.yaml", "params.yaml", ".dvcignore", "pyproject.toml"):
+        shutil.copy(REPO / name, path / name)
+    pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
+    for code in sorted(set(pyproject["tool"]["setuptools"]["package-dir"].values())) + ["tables"]:
+        shutil.copytree(REPO / code, path / code,
+                        ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+    _run(path, "git", "init", "-q")
+    _run(path, "dvc", "init", "-q")
+    _run(path, "dvc", "config", "core.analytics", "false")
+    _run(path, "git", "add", "-A")
+    _run(path, "git", "commit", "-qm", "project")
+    t = time.monotonic()
+    out = _run(path, "ssl-lanes", "table", "run", "pretext", "--seeds", "2",
+               *[a for x in E2E_EXTRAS for a in ("-S", x)])
+    return path, out, time.monotonic() - t
+
+
+@pytest.mark.slow
+def test_table_run_then_show_equals_dvc_exp_show(table_project: tuple[Path, str, float]) -> None:
+    path, out, seconds = table_project
+    print(f"table run pretext, 12 experiments: {seconds:.0f} s")
+    done = _progress(out)
+    assert len(done) == 12 and len({n for n, _, _ in done}) == 12, out
+    # Only the first experiment computes the data; every other restores it from the run-cache.
+    first, *rest = done
+    assert DATA_STAGES <= set(first[1]), out
+    for name, ran, cached in rest:
+        assert not DATA_STAGES & set(ran) and DATA_STAGES <= set(cached), (name, out)
+        assert {"train", "evaluate"} <= set(ran), (name, out)
+    # The workspace is untouched (experiments run in temporary copies).
+    assert _run(path, "git", "status", "--porcelain", "--untracked-files=no") == ""
+    doc = json.loads(_run(path, sys.executable, "-m", "dvc", "exp", "show", "--json"))
+    metrics = fixture_metrics([e for e in doc if e.get("rev") != "workspace"])
+    rows = read_csv(_run(path, "ssl-lanes", "table", "show", "pretext", "--format", "csv"))
+    spec = tables.find_spec("pretext", path / "tables")
+    assert len(rows) == 6 and [r["row"] for r in rows] == [r.name for r in spec.rows]
+    for line in rows:
+        assert line["seeds"] == "2" and line["missing_seeds"] == ""
+        for m in spec.metrics:
+            scale, col = (100.0, f"{m}_pct") if m.startswith("MR_") else (1.0, m)
+            vals = [scale * metrics[f"pretext-{line['row']}-s{s}"][m] for s in (0, 1)]
+            assert float(line[f"{col}_mean"]) == pytest.approx(statistics.fmean(vals), rel=1e-12)
+            assert float(line[f"{col}_std"]) == pytest.approx(statistics.stdev(vals), rel=1e-9,
+                                                              abs=1e-12)
+        paper = spec.row(line["row"]).paper
+        assert [line[f"{'MR_6_pct' if m == 'MR_6' else m}_paper"] != "" for m in
+                ("minADE_6", "minFDE_6", "MR_6")] == [bool(paper)] * 3
+    md = _run(path, "ssl-lanes", "table", "show", "pretext")
+    assert "- Dataset: synthetic (profile tiny" in md and "batch: 2" in md
+    # A second run finds every experiment up to date and runs nothing.
+    again = _run(path, "ssl-lanes", "table", "run", "pretext", "--seeds", "2",
+                 *[a for x in E2E_EXTRAS for a in ("-S", x)])
+    assert "12 up to date, 0 to run" in again and "started" not in again
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="dvc.yaml: maneuvers declares results/maneuvers_report.json "
+                   "as an `outs` entry with cache: false, and DVC saves no run-cache entry for a "
+                   "stage with an uncached plain output, so every experiment recomputes the labels")
+def test_maneuver_labels_come_from_the_run_cache(table_project: tuple[Path, str, float]) -> None:
+    _, out, _ = table_project
+    for name, ran, cached in _progress(out)[1:]:
+        assert "maneuvers" in cached and "maneuvers" not in ran, name
+
+
+@pytest.mark.slow
+def test_parallel_run_through_the_dvc_queue(table_project: tuple[Path, str, float]) -> None:
+    path, _, _ = table_project
+    out = _run(path, "ssl-lanes", "table", "run", "d2i", "--seeds", "1", "--jobs", "2",
+               *[a for x in E2E_EXTRAS for a in ("-S", x)])
+    done = _progress(out)
+    assert [n for n, _, _ in done] == ["d2i-classification-s0", "d2i-regression-s0"], out
+    for _, ran, cached in done:  # the data of the pretext run, from the run-cache
+        assert DATA_STAGES <= set(cached) and "train" in ran, out
+    rows = read_csv(_run(path, "ssl-lanes", "table", "show", "d2i", "--format", "csv"))
+    assert [(r["row"], r["seeds"]) for r in rows] == [("classification", "1"),
+                                                      ("regression", "1")]
