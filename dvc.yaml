@@ -77,7 +77,7 @@ stages:
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py
-      - pipeline/maneuvers.py
+      - pipeline/maneuvers
       - pipeline/shards.py
     params:
       - data.root
@@ -105,7 +105,8 @@ stages:
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py
-      - pipeline/maneuvers.py
+      - pipeline/maneuvers/__init__.py
+      - pipeline/maneuvers/labels.py
       - pipeline/shards.py
       - train/__init__.py
       - train/batch.py
@@ -146,7 +147,8 @@ stages:
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py
-      - pipeline/maneuvers.py
+      - pipeline/maneuvers/__init__.py
+      - pipeline/maneuvers/labels.py
       - pipeline/shards.py
       # train/ except evaluate.py and figure.py (the evaluate stage's)
       - train/__init__.py
@@ -197,7 +199,8 @@ stages:
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py
-      - pipeline/maneuvers.py
+      - pipeline/maneuvers/__init__.py
+      - pipeline/maneuvers/labels.py
       - pipeline/shards.py
       # train/ except pretrain.py (the pretrain stage's)
       - train/__init__.py

@@ -63,19 +63,8 @@ def _cmd_preprocess(args: argparse.Namespace, params: Params) -> int:
     return 0
 
 
-def _maneuver_summary(metrics: dict) -> dict:
-    """The few numbers worth a column in `dvc exp show`; the full report goes elsewhere."""
-    out = {"fit_seconds": metrics["fit_seconds"], "seconds": metrics["seconds"]}
-    for split, m in metrics["splits"].items():
-        out[f"{split}_labelled"] = m["labelled"]
-        if "agreement" in m:
-            out[f"{split}_agreement"] = m["agreement"]["accuracy"]
-            out[f"{split}_majority_baseline"] = m["agreement"]["majority_baseline"]
-    return out
-
-
 def _cmd_maneuvers(args: argparse.Namespace, params: Params) -> int:
-    from .pipeline.maneuvers import run_maneuvers
+    from .pipeline.maneuvers.stage import run_maneuvers, summary
 
     metrics = run_maneuvers(
         shards_dir=args.shards or params.preprocess.out,
@@ -83,16 +72,16 @@ def _cmd_maneuvers(args: argparse.Namespace, params: Params) -> int:
         dataset_root=args.root or params.data.root,
         params=params.maneuvers,
     )
-    summary = _maneuver_summary(metrics)
+    short = summary(metrics)
     if args.metrics:
-        atomic_write_json(args.metrics, summary)
+        atomic_write_json(args.metrics, short)
     if args.report:
         atomic_write_json(args.report, metrics)
     for split in ("train", "val"):
-        if f"{split}_agreement" in summary:
+        if f"{split}_agreement" in short:
             print(f"maneuvers {split}: agreement with synthetic ground truth "
-                  f"{summary[f'{split}_agreement']:.4f} "
-                  f"(majority class {summary[f'{split}_majority_baseline']:.4f})")
+                  f"{short[f'{split}_agreement']:.4f} "
+                  f"(majority class {short[f'{split}_majority_baseline']:.4f})")
     return 0
 
 

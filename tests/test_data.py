@@ -11,7 +11,8 @@ import torch
 
 from ssl_lanes.errors import ConfigError, DataError
 from ssl_lanes.params import EvaluateParams, ManeuverParams, PreprocessParams, TrainParams
-from ssl_lanes.pipeline.maneuvers import read_labels, run_maneuvers
+from ssl_lanes.pipeline.maneuvers.labels import read_labels
+from ssl_lanes.pipeline.maneuvers.stage import run_maneuvers
 from ssl_lanes.pipeline.preprocess.stage import preprocess_split
 from ssl_lanes.pipeline.shards import iter_scenes
 from ssl_lanes.pipeline.synth.dataset import generate_dataset

@@ -199,11 +199,13 @@ def test_touching_code_reruns_exactly_the_stages_that_run_it(project: Path) -> N
         assert changed_stages(project) == STAGES, name
         path.write_text(before)
     # Code of one part of the pipeline re-runs only the stages importing it: the figure code
-    # evaluate only; the pretrain module pretrain only; pipeline/maneuvers.py maneuvers, and
-    # pretrain, train and evaluate, which import it (the labels reader; all import the trainer).
+    # evaluate only; the pretrain module pretrain only; the k-means fit maneuvers only; the label
+    # files' module maneuvers, and pretrain, train and evaluate, which import it (the labels
+    # reader; all import the trainer).
     for rel, stages in (("train/figure.py", {"evaluate"}), ("train/pretrain.py", {"pretrain"}),
-                        ("pipeline/maneuvers.py", {"maneuvers", "pretrain", "train",
-                                                   "evaluate"})):
+                        ("pipeline/maneuvers/fit.py", {"maneuvers"}),
+                        ("pipeline/maneuvers/labels.py", {"maneuvers", "pretrain", "train",
+                                                          "evaluate"})):
         before = (project / rel).read_text()
         _append(project / rel)
         assert changed_stages(project) == stages, rel

@@ -12,27 +12,27 @@ import pyarrow.parquet as pq
 import pytest
 
 from ssl_lanes.errors import ConfigError, DataError
-from ssl_lanes.params import PreprocessParams
-from ssl_lanes.pipeline.maneuvers import (
-    CLASS_NAMES,
-    COLUMNS,
-    LATERAL,
-    LONGITUDINAL,
+from ssl_lanes.params import ManeuverParams, PreprocessParams
+from ssl_lanes.pipeline.maneuvers.fit import (
     ManeuverModel,
-    ManeuverParams,
-    agent_futures,
-    agreement,
     endpoint_groups,
     fit_endpoints,
-    fit_maneuvers,
+    load_model,
+    size_limits,
+)
+from ssl_lanes.pipeline.maneuvers.labels import CLASS_NAMES, LATERAL, LONGITUDINAL, read_labels
+from ssl_lanes.pipeline.maneuvers.lane_change import (
     lane_change_rule,
     lane_distances,
-    load_model,
-    read_ground_truth,
-    read_labels,
-    run_maneuvers,
-    size_limits,
     successor_reach,
+)
+from ssl_lanes.pipeline.maneuvers.stage import (
+    COLUMNS,
+    agent_futures,
+    agreement,
+    fit_maneuvers,
+    read_ground_truth,
+    run_maneuvers,
 )
 from ssl_lanes.pipeline.preprocess.stage import preprocess_split
 from ssl_lanes.pipeline.shards import ShardRows, iter_scenes
@@ -505,3 +505,17 @@ def test_stage_errors(tiny: tuple[Path, Path], tmp_path: Path) -> None:
         run_maneuvers(fake, tmp_path / "out", root, splits=("train", "test"), progress=False)
     with pytest.raises(DataError, match="no val shards"):
         run_maneuvers(fake, tmp_path / "out", root, progress=False)
+
+
+def test_training_side_loads_only_the_label_module() -> None:
+    """train/ reads label files through `maneuvers.labels` alone: no k-means, rule or stage code."""
+    import subprocess
+    import sys
+
+    code = ("import sys, ssl_lanes.train.trainer, ssl_lanes.train.evaluate, "
+            "ssl_lanes.train.pretrain; "
+            "print(sorted(m for m in sys.modules if m.startswith('ssl_lanes.pipeline.maneuvers')"
+            " or m.startswith('k_means_constrained')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["['ssl_lanes.pipeline.maneuvers',",
+                                  "'ssl_lanes.pipeline.maneuvers.labels']"]

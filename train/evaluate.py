@@ -35,7 +35,7 @@ from ssl_lanes.errors import DataError
 from ssl_lanes.files import atomic_write, atomic_write_json, output_lock
 from ssl_lanes.params import EvaluateParams
 
-from ..pipeline.maneuvers import CLASS_NAMES, read_labels
+from ..pipeline.maneuvers.labels import CLASS_NAMES, read_labels
 from .batch import SceneBatch, collate, scene_to_world
 from .data import ShardDataset, evaluation_selection, make_loader
 from .figure import plot_scenes

@@ -51,7 +51,7 @@ from ssl_lanes.errors import ConfigError, DataError, SSLLanesError
 from ssl_lanes.files import atomic_write, output_lock, remove_debris
 from ssl_lanes.params import Params
 
-from ..pipeline.maneuvers import read_labels
+from ..pipeline.maneuvers.labels import read_labels
 from ..pipeline.shards import shard_paths
 from ..pipeline.types import Maneuver
 from .batch import SceneBatch
