@@ -27,11 +27,12 @@ def dense_maps(rng: np.random.Generator, kind: str) -> tuple[str, list[CityMap]]
     try:
         if kind == "grid":
             raise ImportError
-        from ssl_lanes.pipeline.synth.roads import generate_city, road_profile
+        from ssl_lanes.pipeline.synth.profiles import PROFILES
+        from ssl_lanes.pipeline.synth.roads import generate_city
     except ImportError:
         return "random grid (ssl_lanes/testing.py)", [random_city_map(
             rng, n_streets=8, block=100.0, pieces=3, max_lanes=2, turn_prob=0.6)]
-    profile = road_profile("dense")
+    profile = PROFILES["dense"].roads
     return "synth.roads dense", [CityMap.from_segments(c, generate_city(c, profile, rng))
                                  for c in (City.MIA, City.PIT)]
 

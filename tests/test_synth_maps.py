@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from ssl_lanes.pipeline.synth.roads import RoadProfile, generate_city, road_profile
+from ssl_lanes.pipeline.synth.profiles import PROFILES
+from ssl_lanes.pipeline.synth.roads import RoadProfile, generate_city
 from ssl_lanes.pipeline.types import City, CityMap, LaneSegment, TurnDirection
 
 Maps = dict[City, list[LaneSegment]]
@@ -18,7 +19,7 @@ Maps = dict[City, list[LaneSegment]]
 
 @pytest.fixture(scope="module")
 def tiny() -> Maps:
-    return {c: generate_city(c, road_profile("tiny"), np.random.default_rng(0)) for c in City}
+    return {c: generate_city(c, PROFILES["tiny"].roads, np.random.default_rng(0)) for c in City}
 
 
 @pytest.fixture(scope="module")
@@ -72,12 +73,10 @@ def _lateral(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def test_profiles() -> None:
-    tiny, default, dense = (road_profile(n) for n in ("tiny", "default", "dense"))
+    tiny, default, dense = (PROFILES[n].roads for n in ("tiny", "default", "dense"))
     assert tiny.extent_m < default.extent_m < dense.extent_m
     assert 1000.0 <= default.extent_m <= 1500.0 and dense.extent_m >= 1500.0
     assert tiny.density > 0 and default.density < dense.density
-    with pytest.raises(ValueError, match="unknown road profile"):
-        road_profile("huge")
     with pytest.raises(ValueError, match="density"):
         RoadProfile(extent_m=1000.0, density=3.0)
     with pytest.raises(ValueError, match="too small"):
@@ -98,7 +97,7 @@ def _equal(a: list[LaneSegment], b: list[LaneSegment]) -> bool:
 
 @pytest.mark.parametrize("city", list(City))
 def test_deterministic(city: City) -> None:
-    prof = road_profile("tiny")
+    prof = PROFILES["tiny"].roads
     a = generate_city(city, prof, np.random.default_rng(3))
     b = generate_city(city, prof, np.random.default_rng(3))
     c = generate_city(city, prof, np.random.default_rng(4))
@@ -109,7 +108,7 @@ def test_deterministic(city: City) -> None:
 @pytest.mark.parametrize("city", list(City))
 def test_tiny_is_fast_and_small(city: City) -> None:
     t0 = time.perf_counter()
-    segs = generate_city(city, road_profile("tiny"), np.random.default_rng(0))
+    segs = generate_city(city, PROFILES["tiny"].roads, np.random.default_rng(0))
     assert time.perf_counter() - t0 < 1.0
     assert 50 < len(segs) < 2000
     assert sum(s.is_intersection for s in segs) > 0
@@ -282,7 +281,7 @@ def test_turn_lanes_and_traffic_control(maps: Maps) -> None:
 def test_invariants_hold_for_other_seeds(seed: int) -> None:
     multi_lane = 0
     for city in City:
-        segs = generate_city(city, road_profile("tiny"), np.random.default_rng(seed))
+        segs = generate_city(city, PROFILES["tiny"].roads, np.random.default_rng(seed))
         for check in (_check_format, _check_links, _check_connectors, _check_turn_labels,
                       _check_neighbours):
             check(segs)
@@ -402,7 +401,7 @@ def _node_density(city: City, segs: list[LaneSegment], rng: np.random.Generator,
 @pytest.mark.parametrize("city", list(City))
 def test_dense_profile_has_argoverse_density(city: City) -> None:
     t0 = time.perf_counter()
-    segs = generate_city(city, road_profile("dense"), np.random.default_rng(0))
+    segs = generate_city(city, PROFILES["dense"].roads, np.random.default_rng(0))
     assert time.perf_counter() - t0 < 10.0
     counts = _node_density(city, segs, np.random.default_rng(1))
     assert 1000 <= counts.mean() <= 1500, counts.mean()
@@ -410,6 +409,6 @@ def test_dense_profile_has_argoverse_density(city: City) -> None:
 
 @pytest.mark.parametrize("city", list(City))
 def test_default_profile_is_moderate(city: City) -> None:
-    segs = generate_city(city, road_profile("default"), np.random.default_rng(0))
+    segs = generate_city(city, PROFILES["default"].roads, np.random.default_rng(0))
     counts = _node_density(city, segs, np.random.default_rng(1))
     assert 400 <= counts.mean() <= 750, counts.mean()

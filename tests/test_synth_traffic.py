@@ -9,11 +9,9 @@ import numpy as np
 import pytest
 
 from ssl_lanes.pipeline.constants import AV_TRACK_ID, OBS_STEPS, TOTAL_STEPS
-from ssl_lanes.pipeline.synth.traffic import (
-    TrafficGenerator,
-    TrafficProfile,
-    traffic_profile,
-)
+from ssl_lanes.pipeline.synth.profiles import PROFILES
+from ssl_lanes.pipeline.synth.roads import generate_city
+from ssl_lanes.pipeline.synth.traffic import TrafficGenerator, TrafficProfile
 from ssl_lanes.pipeline.types import City, CityMap, Maneuver, ObjectType, TurnDirection
 from ssl_lanes.testing import LANE_WIDTH, four_way_intersection, straight_road
 
@@ -28,7 +26,7 @@ def city_map() -> CityMap:
 
 @pytest.fixture(scope="module")
 def generator(city_map: CityMap) -> TrafficGenerator:
-    return TrafficGenerator(city_map, traffic_profile("dense"))
+    return TrafficGenerator(city_map, PROFILES["dense"].traffic)
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +118,7 @@ def test_same_rng_state_gives_identical_scene(generator: TrafficGenerator) -> No
         assert np.array_equal(getattr(sa, f), getattr(sb, f)), f
     assert sa.track_ids != c.sequence.track_ids
     # a fresh generator on the same map produces the same bytes too
-    d = TrafficGenerator(four_way_intersection(), traffic_profile("dense"))
+    d = TrafficGenerator(four_way_intersection(), PROFILES["dense"].traffic)
     assert np.array_equal(d.scene(7, TOTAL_STEPS, np.random.default_rng(3)).sequence.xy, sa.xy)
 
 
@@ -166,18 +164,16 @@ def test_test_split_scenes_still_record_the_maneuver(generator: TrafficGenerator
 
 
 def test_profiles() -> None:
-    tiny, default, dense = (traffic_profile(n) for n in ("tiny", "default", "dense"))
+    tiny, default, dense = (PROFILES[n].traffic for n in ("tiny", "default", "dense"))
     assert tiny.max_others < default.max_others < dense.max_others == 40
     assert dense.min_others == 5
-    with pytest.raises(ValueError, match="unknown traffic profile"):
-        traffic_profile("huge")
 
 
 # ---- kinematics -----------------------------------------------------------------------------
 
 
 def test_agent_kinematics_without_measurement_noise(city_map: CityMap) -> None:
-    gen = TrafficGenerator(city_map, replace(traffic_profile("tiny"), position_noise=0.0))
+    gen = TrafficGenerator(city_map, replace(PROFILES["tiny"].traffic, position_noise=0.0))
     rng = np.random.default_rng(5)
     for i in range(120):
         xy = agent_track(gen.scene(i, TOTAL_STEPS, rng, maneuver=Maneuver(i % 6)))
@@ -280,7 +276,7 @@ def test_lane_change_moves_one_lane_and_matches_the_spec_rule(city_map: CityMap,
 
 
 def test_maneuver_frequencies_are_skewed_to_straight(city_map: CityMap) -> None:
-    gen = TrafficGenerator(city_map, traffic_profile("tiny"))
+    gen = TrafficGenerator(city_map, PROFILES["tiny"].traffic)
     rng = np.random.default_rng(41)
     counts = np.bincount([int(gen.scene(i, OBS_STEPS, rng).maneuver) for i in range(500)],
                          minlength=6) / 500
@@ -331,7 +327,7 @@ def test_others_are_near_fragmented_and_some_parked(random_scenes: list) -> None
 def test_density_grows_with_profile(city_map: CityMap) -> None:
     means = []
     for name in ("tiny", "default", "dense"):
-        gen = TrafficGenerator(city_map, traffic_profile(name))
+        gen = TrafficGenerator(city_map, PROFILES[name].traffic)
         rng = np.random.default_rng(51)
         counts = []
         for i in range(40):
@@ -344,11 +340,8 @@ def test_density_grows_with_profile(city_map: CityMap) -> None:
 
 
 def test_runs_on_generated_city() -> None:
-    roads = pytest.importorskip("ssl_lanes.pipeline.synth.roads")
-    if not hasattr(roads, "generate_city") or not hasattr(roads, "road_profile"):
-        pytest.skip("roads.py has no generate_city/road_profile yet")
-    segments = roads.generate_city(City.MIA, roads.road_profile("tiny"), np.random.default_rng(0))
-    gen = TrafficGenerator(CityMap.from_segments(City.MIA, segments), traffic_profile("tiny"))
+    segments = generate_city(City.MIA, PROFILES["tiny"].roads, np.random.default_rng(0))
+    gen = TrafficGenerator(CityMap.from_segments(City.MIA, segments), PROFILES["tiny"].traffic)
     rng = np.random.default_rng(1)
     for i in range(30):
         m = gen.available[i % len(gen.available)]
@@ -365,7 +358,7 @@ def test_runs_on_generated_city() -> None:
 def test_equal_size_clustering_recovers_the_true_maneuvers(city_map: CityMap) -> None:
     """Maneuver labels (docs/labels.md#maneuvers) agree with the generator's ground truth."""
     kmc = pytest.importorskip("k_means_constrained")
-    gen = TrafficGenerator(city_map, traffic_profile("tiny"))
+    gen = TrafficGenerator(city_map, PROFILES["tiny"].traffic)
     rng = np.random.default_rng(61)
     scenes = [gen.scene(i, TOTAL_STEPS, rng) for i in range(600)]
     ends = np.array([to_scene_frame(agent_track(s))[-1] for s in scenes])

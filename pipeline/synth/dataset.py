@@ -31,30 +31,14 @@ from ..argoverse.map_files import write_map_files
 from ..arrays import concat_ranges
 from ..constants import MAP_DIR, OBS_STEPS, SPLIT_DIRS, SPLIT_STEPS, SPLITS
 from ..types import City, CityMap, Maneuver
-from .roads import generate_city, road_profile
-from .traffic import TrafficGenerator, traffic_profile
+from .profiles import PROFILES, SynthProfile
+from .roads import generate_city
+from .traffic import TrafficGenerator
 
 #: Bump when the generator's output changes for the same seed and profile.
 GENERATOR_VERSION = "1.0"
 METADATA_FILE = "SYNTHETIC.json"
 GROUND_TRUTH_FILE = "ground_truth.csv"
-
-
-@dataclass(frozen=True)
-class SynthPreset:
-    """Sequence counts and city mix of a named profile (map/traffic knobs live in roads/traffic)."""
-
-    train: int
-    val: int
-    test: int
-    mia_fraction: float = 0.5
-
-
-PRESETS: dict[str, SynthPreset] = {
-    "tiny": SynthPreset(train=40, val=20, test=10),
-    "default": SynthPreset(train=4000, val=800, test=400),
-    "dense": SynthPreset(train=2000, val=500, test=200),
-}
 
 
 @dataclass(frozen=True)
@@ -122,18 +106,18 @@ def _jobs(seed: int, counts: dict[str, int]) -> Iterator[tuple[int, int, int, in
             next_id += 1
 
 
-def _generate_into(tmp: Path, out: Path, profile: str, seed: int, preset: SynthPreset,
+def _generate_into(tmp: Path, out: Path, profile: str, seed: int, spec: SynthProfile,
                    n: dict[str, int], workers: int | None, start: float) -> SynthSummary:
     maps: dict[City, CityMap] = {}
     for i, city in enumerate(City):
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(100 + i,)))
-        maps[city] = CityMap.from_segments(city, generate_city(city, road_profile(profile), rng))
+        maps[city] = CityMap.from_segments(city, generate_city(city, spec.roads, rng))
         write_map_files(tmp / MAP_DIR, maps[city])
-    generators = {c: TrafficGenerator(m, traffic_profile(profile)) for c, m in maps.items()}
+    generators = {c: TrafficGenerator(m, spec.traffic) for c, m in maps.items()}
 
     jobs = list(_jobs(seed, n))
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) // 50 + 1))
-    init = (generators, maps, tmp, preset.mia_fraction)
+    init = (generators, maps, tmp, spec.mia_fraction)
     bar = tqdm(total=len(jobs), desc=f"synth {profile}", unit="seq", smoothing=0.1)
     rows = []
     if workers == 1:
@@ -183,15 +167,15 @@ def generate_dataset(out: str | Path, profile: str = "default", seed: int = 0,
                      counts: dict[str, int | None] | None = None,
                      workers: int | None = None) -> SynthSummary:
     """Generate the dataset root `out` (replacing it) and return what was written."""
-    if profile not in PRESETS:
-        raise ConfigError(f"unknown synth profile {profile!r} (choose from {', '.join(PRESETS)})")
-    preset = PRESETS[profile]
-    n = {s: getattr(preset, s) for s in SPLITS}
+    if profile not in PROFILES:
+        raise ConfigError(f"unknown synth profile {profile!r} (choose from {', '.join(PROFILES)})")
+    spec = PROFILES[profile]
+    n = {s: getattr(spec, s) for s in SPLITS}
     n.update({k: v for k, v in (counts or {}).items() if v is not None})
     start = time.perf_counter()
     out = Path(out)
     with atomic_folder(out) as tmp:  # one writer; the path holds the old or the new root
         for split in SPLITS:
             (tmp / SPLIT_DIRS[split]).mkdir(parents=True)
-        summary = _generate_into(tmp, out, profile, seed, preset, n, workers, start)
+        summary = _generate_into(tmp, out, profile, seed, spec, n, workers, start)
     return summary

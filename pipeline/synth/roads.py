@@ -42,7 +42,7 @@ Frame = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 @dataclass(frozen=True)
 class RoadProfile:
-    """Size and lane density of a synthetic city."""
+    """Size and lane density of a synthetic city (the named ones: `profiles.PROFILES`)."""
 
     extent_m: float  # side of the (square) city area
     density: float  # 1.0 ≈ Argoverse downtown: ~1,000–1,500 lane nodes within ±100 m of a junction
@@ -53,22 +53,6 @@ class RoadProfile:
         if not self.extent_m >= 2.5 * block_spacing(self.density):
             raise ValueError(f"extent_m {self.extent_m} too small for density {self.density} "
                              f"(need ≥ {2.5 * block_spacing(self.density):.0f} m)")
-
-
-_PROFILES = {
-    "tiny": RoadProfile(extent_m=400.0, density=0.6),
-    "default": RoadProfile(extent_m=1500.0, density=0.35),
-    "dense": RoadProfile(extent_m=2000.0, density=1.0),
-}
-
-
-def road_profile(name: str) -> RoadProfile:
-    """Named profile: "tiny" (tests), "default" (moderate density), "dense" (Argoverse density)."""
-    try:
-        return _PROFILES[name]
-    except KeyError:
-        raise ValueError(f"unknown road profile {name!r}; expected one of {sorted(_PROFILES)}") \
-            from None
 
 
 def generate_city(city: City, profile: RoadProfile, rng: np.random.Generator) -> list[LaneSegment]:

@@ -90,7 +90,7 @@ _OTHERS_AHEAD = 3.0 * OTHERS_V_MAX + 5.0
 
 @dataclass(frozen=True)
 class TrafficProfile:
-    """Knobs of the traffic generator."""
+    """Knobs of the traffic generator (the named ones: `profiles.PROFILES`)."""
 
     min_others: int = 5  # OTHERS tracks per sequence
     max_others: int = 40
@@ -103,22 +103,6 @@ class TrafficProfile:
     lateral_noise: float = 0.3  # m, largest smooth lateral offset from the centerline
     position_noise: float = 0.01  # m, standard deviation of the measurement noise
     maneuver_weights: tuple[float, ...] = MANEUVER_WEIGHTS  # by Maneuver code, see there
-
-
-_PROFILES = {
-    "tiny": TrafficProfile(min_others=5, max_others=8),
-    "default": TrafficProfile(min_others=5, max_others=16),
-    "dense": TrafficProfile(min_others=5, max_others=40),
-}
-
-
-def traffic_profile(name: str) -> TrafficProfile:
-    """The named profile: "tiny", "default" or "dense" (Argoverse-like density)."""
-    try:
-        return _PROFILES[name]
-    except KeyError:
-        raise ValueError(f"unknown traffic profile {name!r} (choose from "
-                         f"{', '.join(_PROFILES)})") from None
 
 
 @dataclass(frozen=True)
