@@ -239,3 +239,22 @@ def test_model_sizes_come_from_its_config(scenes: list[dict], tmp_path: Path) ->
     with pytest.raises(ValueError, match="60"):
         evaluate(long, scenes, EvaluateParams(out=str(tmp_path / "h60"), batch_size=4))
     assert not (tmp_path / "h60" / "forecasts.parquet").exists()
+
+
+def test_figure_write_is_atomic_and_deterministic(scenes: list[dict], model: SSLLanesNet,
+                                                   tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """Same inputs → same bytes; a failing draw leaves the previous figure and no temp file."""
+    fc = forecast(model, scenes)
+    path = plot_scenes(scenes, fc, tmp_path / "fig.png", n=2)
+    first = path.read_bytes()
+    assert plot_scenes(scenes, fc, path, n=2).read_bytes() == first
+
+    def broken(self: object, fname: object, **kwargs: object) -> None:
+        fname.write(b"half a png")  # type: ignore[attr-defined]
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr("matplotlib.figure.Figure.savefig", broken)
+    with pytest.raises(RuntimeError, match="disk full"):
+        plot_scenes(scenes, fc, path, n=2)
+    assert path.read_bytes() == first and sorted(p.name for p in tmp_path.iterdir()) == ["fig.png"]

@@ -8,7 +8,6 @@ forecast modes (green; line width and opacity by probability, the probability at
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -18,6 +17,8 @@ from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patheffects import withStroke
+
+from ssl_lanes.files import atomic_write
 
 from .metrics import scenario_metrics
 from .predict import Forecasts
@@ -145,12 +146,5 @@ def plot_scenes(scenes: Sequence[dict], forecasts: Forecasts, path: str | Path,
     fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
     fig.suptitle("SSL-Lanes forecasts (scene frame: AGENT heading +x, metres)", fontsize=10)
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        fig.savefig(tmp, format="png", dpi=120, metadata={"Software": None})
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120,
+                                                    metadata={"Software": None}))
