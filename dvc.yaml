@@ -124,10 +124,7 @@ stages:
       - model
       - loss
     outs:
-      - ${pretrain.out}/model.pt
-      - ${pretrain.out}/checkpoints:
-          persist: true
-          cache: false
+      - ${pretrain.out}/model.pt  # its resume checkpoints, like train's, are not an output
     metrics:
       - results/pretrain/metrics.json:
           cache: false
@@ -171,12 +168,11 @@ stages:
       - success
       - train
     outs:
+      # Only the exported model. <train.out>/checkpoints/ is resume state, not an output: DVC
+      # leaves undeclared files alone, so a killed run resumes from it (the trainer ignores a
+      # checkpoint whose configuration or data fingerprint differs), and it is never committed,
+      # pushed or pulled (.gitignore), so a teammate's clone is up to date without it.
       - ${train.out}/model.pt
-      # Kept across runs so a killed run resumes; the trainer ignores a checkpoint whose
-      # configuration or data fingerprint differs from the run's.
-      - ${train.out}/checkpoints:
-          persist: true
-          cache: false
     metrics:
       - results/train/metrics.json:
           cache: false

@@ -9,8 +9,8 @@ experiment. With `pretrain.steps: 0` (the default) nothing is trained: the stage
 seeded, untrained model in seconds, marked `trained_steps: 0`, which `init_map: pretrain`
 refuses — the default pipeline pays nothing for a stage it does not use.
 
-Outputs: `<pretrain.out>/model.pt` (exported model), `<pretrain.out>/checkpoints/` (resume),
-`results/pretrain/` (DVCLive; with steps 0 just metrics.json).
+Outputs: `<pretrain.out>/model.pt` (exported model); `<pretrain.out>/checkpoints/` holds resume
+state (not a DVC output); `results/pretrain/` (DVCLive; with steps 0 just metrics.json).
 """
 
 from __future__ import annotations
@@ -46,7 +46,6 @@ def run_pretraining(params: Params, shards_dir: str | Path,
     if p.steps == 0:
         torch.manual_seed(p.seed)
         path = export_model(SSLLanesNet(params.model), out / "model.pt", trained_steps=0)
-        (out / "checkpoints").mkdir(parents=True, exist_ok=True)
         atomic_write_json(Path(results_dir) / "metrics.json", {"train": {"steps": 0}})
         return path
     summary = run_training(pretrain_params(params), shards_dir, labels_dir=None,
