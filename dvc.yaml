@@ -42,10 +42,13 @@ stages:
         - pipeline/constants.py
         - pipeline/types.py
         - pipeline/argoverse
+        - pipeline/argoverse2
+        - pipeline/datasets.py
         - pipeline/preprocess
         - pipeline/shards.py
       params:
         - data.root
+        - data.format
         - preprocess.out
         - preprocess.shard_size
         - preprocess.row_group_size

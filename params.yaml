@@ -2,9 +2,12 @@
 
 # The Argoverse v1 dataset root that preprocessing reads: a folder holding map_files/ and either
 # train/data, val/data, test_obs/data CSV folders or the official forecasting_*_v1.1.tar.gz
-# tarballs. Point it at a real download to leave the synthetic data behind.
+# tarballs. Point it at a real download to leave the synthetic data behind. An Argoverse 2 root
+# holds train/, val/, test/ scenario folders (<id>/scenario_<id>.parquet + log map JSON) or the
+# released train.tar, val.tar, test.tar (docs/format.md#argoverse-2).
 data:
   root: data/synthetic
+  format: auto       # auto (by layout) | argoverse1 | argoverse2
 
 # Embedded synthetic two-city dataset (MIA grid, PIT irregular) in the exact Argoverse layout.
 synth:

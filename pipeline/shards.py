@@ -10,13 +10,19 @@ Dilated edges are stored per scale s as `pre_s` / `suc_s`: walks of exactly 2**s
 
 Column order and writer options are fixed and no timestamps are written, so the same scenes give
 byte-identical files for the same package versions.
+
+The history / future item shapes are a function of the dataset (`ShardLayout`): Argoverse v1
+shards (20 observed, 30 future steps) carry no layout metadata, so their bytes are those of schema
+version 1 before layouts existed; any other layout writes `ssl_lanes.obs_steps` /
+`ssl_lanes.future_steps` into the file metadata, and its optional columns (AV2: the scalar
+`scenario_id`, per-actor `object_classes` and `categories`) after the standard ones.
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -77,15 +83,85 @@ SCALAR_FIELDS: tuple[pa.Field, ...] = (
     pa.field("orig", pa.list_(pa.float64(), 2), nullable=False),
     pa.field("theta", pa.float64(), nullable=False),
 )
-SCHEMA = pa.schema(
-    [*SCALAR_FIELDS,
-     *(pa.field(c.name, pa.list_(c.value_type), nullable=c.nullable) for c in ARRAY_COLUMNS)],
-    metadata={"ssl_lanes.shard_schema_version": SCHEMA_VERSION},
-)
-_ENCODING = {f"{c.name}.list.element": "BYTE_STREAM_SPLIT" if pa.types.is_floating(c.value_type)
-             else "DELTA_BINARY_PACKED"
-             for c in ARRAY_COLUMNS if pa.types.is_floating(c.value_type)
-             or pa.types.is_integer(c.value_type)}
+#: Optional scalar columns (string per scene) a layout may add after `SCALAR_FIELDS`.
+SCENE_ATTR_FIELDS: dict[str, pa.Field] = {
+    "scenario_id": pa.field("scenario_id", pa.string(), nullable=False),
+}
+#: Optional per-actor columns (one int8 code per kept actor) a layout may add after ARRAY_COLUMNS.
+ACTOR_ATTR_COLUMNS: dict[str, Column] = {
+    "object_classes": Column("object_classes", pa.int8(),
+                             doc="(A,) AV2 object_type code (Av2ObjectType)"),
+    "categories": Column("categories", pa.int8(), doc="(A,) AV2 track category (TrackCategory)"),
+}
+_OBS_KEY, _FUTURE_KEY = b"ssl_lanes.obs_steps", b"ssl_lanes.future_steps"
+
+
+@dataclass(frozen=True)
+class ShardLayout:
+    """What a dataset's shards hold: history / future lengths and optional columns."""
+
+    obs_steps: int = 20
+    future_steps: int = 30
+    scene_attrs: tuple[str, ...] = ()  # names in SCENE_ATTR_FIELDS
+    actor_attrs: tuple[str, ...] = ()  # names in ACTOR_ATTR_COLUMNS
+
+    def __post_init__(self) -> None:
+        if self.obs_steps < 2 or self.future_steps < 1:
+            raise ValueError(f"shard layout needs obs_steps >= 2 and future_steps >= 1, got "
+                             f"{self.obs_steps} / {self.future_steps}")
+        unknown = [n for n in self.scene_attrs if n not in SCENE_ATTR_FIELDS] + [
+            n for n in self.actor_attrs if n not in ACTOR_ATTR_COLUMNS]
+        if unknown:
+            raise ValueError(f"shard layout: unknown optional column(s) {', '.join(unknown)}")
+
+    @property
+    def scalar_fields(self) -> tuple[pa.Field, ...]:
+        return (*SCALAR_FIELDS, *(SCENE_ATTR_FIELDS[n] for n in self.scene_attrs))
+
+    @property
+    def array_columns(self) -> tuple[Column, ...]:
+        """ARRAY_COLUMNS with this layout's history / future shapes, then the actor extras."""
+        shapes = {"feats": (self.obs_steps, 3), "future": (self.future_steps, 2),
+                  "future_valid": (self.future_steps,)}
+        cols = tuple(replace(c, item_shape=shapes[c.name]) if c.name in shapes else c
+                     for c in ARRAY_COLUMNS)
+        return (*cols, *(ACTOR_ATTR_COLUMNS[n] for n in self.actor_attrs))
+
+    def schema(self) -> pa.Schema:
+        meta = {"ssl_lanes.shard_schema_version": SCHEMA_VERSION}
+        if (self.obs_steps, self.future_steps) != (20, 30):
+            meta.update({_OBS_KEY.decode(): str(self.obs_steps),
+                         _FUTURE_KEY.decode(): str(self.future_steps)})
+        return pa.schema(
+            [*self.scalar_fields,
+             *(pa.field(c.name, pa.list_(c.value_type), nullable=c.nullable)
+               for c in self.array_columns)],
+            metadata=meta)
+
+    @classmethod
+    def of_schema(cls, schema: pa.Schema) -> ShardLayout:
+        """The layout a shard file's schema (metadata and column names) was written with."""
+        meta = schema.metadata or {}
+        names = set(schema.names)
+        return cls(obs_steps=int(meta.get(_OBS_KEY, b"20")),
+                   future_steps=int(meta.get(_FUTURE_KEY, b"30")),
+                   scene_attrs=tuple(n for n in SCENE_ATTR_FIELDS if n in names),
+                   actor_attrs=tuple(n for n in ACTOR_ATTR_COLUMNS if n in names))
+
+
+#: Argoverse v1: 20 observed and 30 future steps, no optional columns.
+V1_LAYOUT = ShardLayout()
+SCHEMA = V1_LAYOUT.schema()
+
+
+def _encoding(columns: Sequence[Column]) -> dict[str, str]:
+    return {f"{c.name}.list.element": "BYTE_STREAM_SPLIT" if pa.types.is_floating(c.value_type)
+            else "DELTA_BINARY_PACKED"
+            for c in columns if pa.types.is_floating(c.value_type)
+            or pa.types.is_integer(c.value_type)}
+
+
+_ENCODING = _encoding(ARRAY_COLUMNS)
 
 
 def _list_array(chunks: Sequence[np.ndarray | None], value_type: pa.DataType,
@@ -106,16 +182,17 @@ def _list_array(chunks: Sequence[np.ndarray | None], value_type: pa.DataType,
                                     mask=mask)
 
 
-def scenes_table(scalars: Mapping[str, Sequence], arrays: Sequence[Mapping[str, object]]
-                 ) -> pa.Table:
+def scenes_table(scalars: Mapping[str, Sequence], arrays: Sequence[Mapping[str, object]],
+                 layout: ShardLayout = V1_LAYOUT) -> pa.Table:
     """One Arrow table (a row group) of scenes given as columns.
 
-    `scalars` maps each of `SCALAR_FIELDS` (seq_id, city, orig, theta) to one value per scene;
-    `arrays[i]` maps every `ARRAY_COLUMNS` name to scene i's array in the documented shape
-    (`track_ids`: a sequence of str; `future` / `future_valid`: None on the test split).
+    `scalars` maps each of `layout.scalar_fields` (seq_id, city, orig, theta, then the layout's
+    scene attributes) to one value per scene; `arrays[i]` maps every `layout.array_columns` name
+    to scene i's array in the documented shape (`track_ids`: a sequence of str; `future` /
+    `future_valid`: None on the test split).
     """
     n = len(arrays)
-    if any(len(scalars[f.name]) != n for f in SCALAR_FIELDS):
+    if any(len(scalars[f.name]) != n for f in layout.scalar_fields):
         raise ValueError("scenes_table: every scalar column needs one value per scene")
     cols: list[pa.Array] = [
         pa.array(scalars["seq_id"], pa.int64()),
@@ -124,25 +201,29 @@ def scenes_table(scalars: Mapping[str, Sequence], arrays: Sequence[Mapping[str, 
             pa.array(np.concatenate([np.asarray(o, np.float64) for o in scalars["orig"]])
                      if n else np.zeros(0), pa.float64()), 2),
         pa.array(scalars["theta"], pa.float64()),
+        *(pa.array(scalars[name], pa.string()) for name in layout.scene_attrs),
     ]
-    for c in ARRAY_COLUMNS:
+    for c in layout.array_columns:
         if c.name == "track_ids":
             cols.append(pa.array([list(a["track_ids"]) for a in arrays], pa.list_(pa.string())))
         else:
             cols.append(_list_array([a[c.name] for a in arrays], c.value_type, c.planar))
-    return pa.Table.from_arrays(cols, schema=SCHEMA)
+    return pa.Table.from_arrays(cols, schema=SCHEMA if layout == V1_LAYOUT else layout.schema())
 
 
 class ShardWriter:
     """Streams row groups into `path` under a temporary name; `close()` renames it into place."""
 
-    def __init__(self, path: str | Path, compression_level: int = 3) -> None:
+    def __init__(self, path: str | Path, compression_level: int = 3,
+                 layout: ShardLayout = V1_LAYOUT) -> None:
         self.path = Path(path)
         self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        v1 = layout == V1_LAYOUT
         self._writer = pq.ParquetWriter(
-            self.tmp, SCHEMA, compression="zstd", compression_level=compression_level,
+            self.tmp, SCHEMA if v1 else layout.schema(), compression="zstd",
+            compression_level=compression_level,
             use_dictionary=False, write_statistics=["seq_id", "city", "theta"],
-            column_encoding=_ENCODING,
+            column_encoding=_ENCODING if v1 else _encoding(layout.array_columns),
         )
         self.rows = 0
 
@@ -169,6 +250,9 @@ class ShardRows:
     theta: np.ndarray  # (B,) float64
     values: dict[str, np.ndarray]  # column → (total items, *item_shape); planar ones flat
     offsets: dict[str, np.ndarray]  # column → (B + 1,) int64 item offsets
+    #: The layout's scene attributes (e.g. AV2 `scenario_id`) that were read, one str per scene.
+    attrs: dict[str, list[str]] = field(default_factory=dict)
+    layout: ShardLayout = V1_LAYOUT
 
     def __len__(self) -> int:
         return int(self.seq_id.shape[0])
@@ -183,17 +267,18 @@ class ShardRows:
             else:
                 out[name] = v[o[i]:o[i + 1]]
         out["city"] = self.city[i]
+        for name, v in self.attrs.items():
+            out[name] = v[i]
         return out
 
 
-_ITEM_SIZE = {c.name: int(np.prod(c.item_shape, dtype=np.int64)) for c in ARRAY_COLUMNS}
-_ITEM_SHAPE = {c.name: c.item_shape for c in ARRAY_COLUMNS}
 _PLANAR = frozenset(c.name for c in ARRAY_COLUMNS if c.planar)
 
 
 def _columnar(table: pa.Table) -> ShardRows:
     values, offsets = {}, {}
-    for c in ARRAY_COLUMNS:
+    layout = ShardLayout.of_schema(table.schema)
+    for c in layout.array_columns:
         if c.name not in table.column_names:
             continue
         arr = table.column(c.name).combine_chunks()
@@ -203,14 +288,17 @@ def _columnar(table: pa.Table) -> ShardRows:
         flat = arr.values.to_numpy(zero_copy_only=False)
         base = off[0]
         flat = flat[base:off[-1]]
-        size = _ITEM_SIZE[c.name]
+        size = int(np.prod(c.item_shape, dtype=np.int64))
         planar_or_scalar = size == 1 or c.planar
-        values[c.name] = flat if planar_or_scalar else flat.reshape(-1, *_ITEM_SHAPE[c.name])
+        values[c.name] = flat if planar_or_scalar else flat.reshape(-1, *c.item_shape)
         offsets[c.name] = (off - base) // size
     orig = table.column("orig").combine_chunks().values.to_numpy().reshape(-1, 2)
     return ShardRows(
         seq_id=table.column("seq_id").to_numpy(), city=table.column("city").to_pylist(),
         orig=orig, theta=table.column("theta").to_numpy(), values=values, offsets=offsets,
+        attrs={n: table.column(n).to_pylist() for n in layout.scene_attrs
+               if n in table.column_names},
+        layout=layout,
     )
 
 
@@ -220,6 +308,20 @@ def check_schema(path: str | Path, pf: pq.ParquetFile) -> None:
     if version != SCHEMA_VERSION:
         raise DataError(path, f"shard schema version {version or 'missing'!s}, this code reads "
                               f"{SCHEMA_VERSION}: re-run preprocessing")
+    try:
+        ShardLayout.of_schema(pf.schema_arrow)
+    except ValueError as exc:
+        raise DataError(path, f"bad shard layout metadata ({exc})") from None
+
+
+def shard_layout(path: str | Path) -> ShardLayout:
+    """The layout of one shard file (DataError if it is not a readable shard)."""
+    try:
+        pf = pq.ParquetFile(path)
+    except (OSError, pa.ArrowInvalid) as exc:
+        raise DataError(path, f"not a readable Parquet shard ({exc})") from None
+    check_schema(path, pf)
+    return ShardLayout.of_schema(pf.schema_arrow)
 
 
 def read_row_group(pf: pq.ParquetFile, index: int, columns: Sequence[str] | None = None
@@ -237,8 +339,8 @@ def iter_shard(path: str | Path, columns: Sequence[str] | None = None) -> Iterat
     check_schema(path, pf)
     wanted = None
     if columns is not None:
-        wanted = [f.name for f in SCALAR_FIELDS] + [c for c in columns if c not in
-                                                     {f.name for f in SCALAR_FIELDS}]
+        scalars = [f.name for f in ShardLayout.of_schema(pf.schema_arrow).scalar_fields]
+        wanted = scalars + [c for c in columns if c not in set(scalars)]
     for i in range(pf.num_row_groups):
         yield read_row_group(pf, i, wanted)
 

@@ -6,7 +6,7 @@ columnar numpy arrays wherever a hot path (preprocessing) reads many values at o
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum, IntEnum
 
@@ -26,12 +26,48 @@ class City(str, Enum):
         return CITY_MAP_IDS[self.value]
 
 
+class Av2City(str, Enum):
+    """Argoverse 2 motion-forecasting cities, named as the scenario files' `city` column."""
+
+    AUSTIN = "austin"
+    DEARBORN = "dearborn"
+    MIAMI = "miami"
+    PALO_ALTO = "palo-alto"
+    PITTSBURGH = "pittsburgh"
+    WASHINGTON_DC = "washington-dc"
+
+
 class ObjectType(IntEnum):
     """OBJECT_TYPE of a forecasting track; the integer codes are what shards store."""
 
     AGENT = 0
     AV = 1
     OTHERS = 2
+
+
+class Av2ObjectType(IntEnum):
+    """Argoverse 2 `object_type` (10-class taxonomy), in av2's enum order; shards store the codes
+    in `object_classes` (docs/format.md#argoverse-2)."""
+
+    VEHICLE = 0
+    PEDESTRIAN = 1
+    MOTORCYCLIST = 2
+    CYCLIST = 3
+    BUS = 4
+    STATIC = 5
+    BACKGROUND = 6
+    CONSTRUCTION = 7
+    RIDERLESS_BICYCLE = 8
+    UNKNOWN = 9
+
+
+class TrackCategory(IntEnum):
+    """Argoverse 2 `object_category` of a track, with av2's codes (stored in `categories`)."""
+
+    TRACK_FRAGMENT = 0
+    UNSCORED_TRACK = 1
+    SCORED_TRACK = 2
+    FOCAL_TRACK = 3
 
 
 class TurnDirection(IntEnum):
@@ -84,7 +120,7 @@ class ForecastingSequence:
     """
 
     seq_id: int
-    city: City
+    city: City | Av2City
     source: str  # file or tar member the sequence came from, for error messages
     timestamps: np.ndarray  # (T,) float64, sorted unique
     track_ids: tuple[str, ...]  # (K,)
@@ -92,6 +128,13 @@ class ForecastingSequence:
     row_track: np.ndarray  # (R,) int32 track index of each row
     row_step: np.ndarray  # (R,) int16 step of each row
     xy: np.ndarray  # (R, 2) float64 city-frame positions
+    #: Dataset-specific extras (empty for Argoverse v1). `track_attrs`: (K,) int8 codes per track,
+    #: stored per kept actor as shard columns of the same name; `scene_attrs`: strings stored as
+    #: scalar shard columns (AV2: `object_classes`, `categories`; `scenario_id`).
+    track_attrs: Mapping[str, np.ndarray] = field(default_factory=dict)
+    scene_attrs: Mapping[str, str] = field(default_factory=dict)
+    #: The scene's own map, for datasets that ship one per scenario (AV2); None = the city's map.
+    city_map: CityMap | None = None
 
     @property
     def num_steps(self) -> int:
@@ -144,7 +187,7 @@ class CityMap:
     but `segments` keeps the ids as written.
     """
 
-    city: City
+    city: City | Av2City
     segments: tuple[LaneSegment, ...]
     halluc_bbox: np.ndarray  # (L, 4) float64
     source: str = ""
@@ -197,7 +240,7 @@ class CityMap:
 
     @classmethod
     def from_segments(
-        cls, city: City, segments: Sequence[LaneSegment], source: str = ""
+        cls, city: City | Av2City, segments: Sequence[LaneSegment], source: str = ""
     ) -> CityMap:
         """Build a map whose bbox table is hallucinated from the centerlines (no table files)."""
         bbox = np.array([halluc_bbox(s.centerline) for s in segments]).reshape(-1, 4)

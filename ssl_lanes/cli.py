@@ -52,7 +52,8 @@ def _cmd_preprocess(args: argparse.Namespace, params: Params) -> int:
         p = dataclasses.replace(p, out=args.out)
     root = args.root or params.data.root
     for split in args.split:
-        report = preprocess_split(root, split, p, workers=args.workers)
+        report = preprocess_split(root, split, p, workers=args.workers,
+                                  data_format=params.data.format)
         metrics = report.metrics()
         print(f"preprocess {split}: {json.dumps(metrics)}")
         if report.skipped:

@@ -25,9 +25,11 @@ HeadKind = Literal["linear", "mlp"]
 
 @dataclass(frozen=True)
 class DataParams:
-    """Where the Argoverse v1 dataset root is: the synthetic default or a real download."""
+    """Where the dataset root is (the synthetic default or a real download), and its format."""
 
     root: str = "data/synthetic"
+    #: auto: Argoverse v1 or Argoverse 2 by the root's layout (docs/format.md).
+    format: Literal["auto", "argoverse1", "argoverse2"] = "auto"
 
 
 @dataclass(frozen=True)

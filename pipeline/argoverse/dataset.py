@@ -6,14 +6,17 @@ Preprocessing talks to this adapter only, and gets the common records of `pipeli
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
-from ..constants import MAP_DIR, SPLITS
+from ssl_lanes.errors import DataError
+
+from ..constants import MAP_DIR, OBS_STEPS, PRED_STEPS, SPLIT_STEPS, SPLITS
 from ..types import City, CityMap, ForecastingSequence, Split
 from . import forecasting
-from .forecasting import DEFAULT_BATCH, SequenceRef
+from .forecasting import DEFAULT_BATCH, SequenceRef, parse_forecasting_batch
 from .map_files import load_city_map
 
 
@@ -26,6 +29,12 @@ class ArgoverseDataset:
     """
 
     root: Path
+    # the DatasetAdapter attributes (pipeline/datasets.py)
+    format = "argoverse1"
+    obs_steps = OBS_STEPS
+    future_steps = PRED_STEPS
+    scene_attrs: ClassVar[tuple[str, ...]] = ()
+    track_attrs: ClassVar[tuple[str, ...]] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "root", Path(self.root))
@@ -60,3 +69,28 @@ class ArgoverseDataset:
     def city_map(self, city: City | str) -> CityMap:
         """The city's map (cached per process; treat as read-only; raises `MapError`)."""
         return load_city_map(self.map_dir, City(city))
+
+    # -- the DatasetAdapter operations (pipeline/datasets.py) ---------------------------------
+
+    def count(self, split: Split | str) -> int | None:
+        """Valid and invalid CSV names of a folder split (None for a tarball)."""
+        source = self.split_source(split)
+        if source is None or not source.is_dir():
+            return None
+        return sum(map(len, forecasting.scan_split(self.root, split)))
+
+    def iter_raw(self, split: Split | str) -> Iterator[tuple[str, bytes]]:
+        """(source, bytes) of every CSV of the split (`forecasting.iter_raw`)."""
+        return forecasting.iter_raw(self.root, split)
+
+    def parse_batch(self, items: Sequence[tuple[str, bytes]], split: Split | str
+                    ) -> list[ForecastingSequence | DataError]:
+        return parse_forecasting_batch(items, SPLIT_STEPS[Split(split).value])
+
+    def iter_results(self, split: Split | str, batch_size: int = DEFAULT_BATCH
+                     ) -> Iterator[list[ForecastingSequence | DataError]]:
+        return forecasting.iter_split_results(self.root, split, batch_size)
+
+    def scene_map(self, seq: ForecastingSequence) -> CityMap:
+        """The map of the sequence's city (raises `MapError`, which fails a whole split)."""
+        return self.city_map(City(seq.city))

@@ -21,6 +21,10 @@ class PreprocessConfig:
     num_scales: int = 6
     cross_dist: float = 6.0
     cross_angle: float = math.pi / 4
+    #: The dataset's horizons (the adapter's): steps observed (the scene's "now" is step
+    #: obs_steps - 1) and future steps stored. Argoverse v1: 20 / 30; Argoverse 2: 50 / 60.
+    obs_steps: int = 20
+    future_steps: int = 30
 
     def __post_init__(self) -> None:
         x_min, x_max, y_min, y_max = self.pred_range
@@ -31,5 +35,8 @@ class PreprocessConfig:
             raise ConfigError(f"num_scales must be >= 1, got {self.num_scales}")
         if not self.cross_dist > 0:
             raise ConfigError(f"cross_dist must be > 0, got {self.cross_dist}")
+        if self.obs_steps < 2 or self.future_steps < 1:
+            raise ConfigError(f"obs_steps must be >= 2 and future_steps >= 1, got "
+                              f"{self.obs_steps} / {self.future_steps}")
         if not 0 < self.cross_angle <= math.pi:
             raise ConfigError(f"cross_angle must be in (0, pi], got {self.cross_angle}")

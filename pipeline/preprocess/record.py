@@ -3,14 +3,14 @@ I/O: `pipeline/shards.py` owns the format and the writer)."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
 
-from ..shards import NUM_SCALES, scenes_table
-from ..types import City, CityMap, ForecastingSequence
+from ..shards import NUM_SCALES, V1_LAYOUT, ShardLayout, scenes_table
+from ..types import Av2City, City, CityMap, ForecastingSequence
 from .config import PreprocessConfig
 from .d2i import d2i_labels
 from .lane_graph import LaneGraph, build_lane_graph
@@ -22,12 +22,15 @@ class SceneRecord:
     """Everything preprocessing computes for one sequence."""
 
     seq_id: int
-    city: City
+    city: City | Av2City
     orig: np.ndarray  # (2,) float64 world origin of the scene frame
     theta: float  # scene-frame rotation, radians (p_scene = R(θ)(p_world − orig))
     actors: SceneActors
     graph: LaneGraph
     d2i: np.ndarray  # (N,) int16 lane-level hops to the nearest intersection, −1 = none
+    #: The sequence's dataset-specific extras: scene strings, and per *kept* actor (A,) codes.
+    scene_attrs: Mapping[str, str] = field(default_factory=dict)
+    actor_attrs: Mapping[str, np.ndarray] = field(default_factory=dict)
 
 
 def preprocess_scene(seq: ForecastingSequence, city_map: CityMap, cfg: PreprocessConfig,
@@ -36,7 +39,10 @@ def preprocess_scene(seq: ForecastingSequence, city_map: CityMap, cfg: Preproces
     actors = normalise_scene(seq, cfg, with_future)
     graph = build_lane_graph(city_map, actors.orig, actors.theta, cfg)
     return SceneRecord(seq_id=seq.seq_id, city=seq.city, orig=actors.orig, theta=actors.theta,
-                       actors=actors, graph=graph, d2i=d2i_labels(graph))
+                       actors=actors, graph=graph, d2i=d2i_labels(graph),
+                       scene_attrs=seq.scene_attrs,
+                       actor_attrs={k: np.take(v, actors.track_idcs)
+                                    for k, v in seq.track_attrs.items()})
 
 
 def record_arrays(rec: SceneRecord) -> dict[str, np.ndarray | None]:
@@ -57,11 +63,16 @@ def record_arrays(rec: SceneRecord) -> dict[str, np.ndarray | None]:
     return out
 
 
-def records_table(records: Sequence[SceneRecord], track_ids: Sequence[Sequence[str]]) -> pa.Table:
-    """One shard row group from preprocessed scenes and their kept actors' TRACK_IDs."""
-    arrays = [{**record_arrays(rec), "track_ids": ids}
+def records_table(records: Sequence[SceneRecord], track_ids: Sequence[Sequence[str]],
+                  layout: ShardLayout = V1_LAYOUT) -> pa.Table:
+    """One shard row group from preprocessed scenes and their kept actors' TRACK_IDs; the
+    layout's optional columns come from the records' `scene_attrs` / `actor_attrs`."""
+    arrays = [{**record_arrays(rec), **{n: rec.actor_attrs[n] for n in layout.actor_attrs},
+               "track_ids": ids}
               for rec, ids in zip(records, track_ids, strict=True)]
     return scenes_table({"seq_id": [r.seq_id for r in records],
                          "city": [r.city.value for r in records],
                          "orig": [r.orig for r in records],
-                         "theta": [r.theta for r in records]}, arrays)
+                         "theta": [r.theta for r in records],
+                         **{n: [r.scene_attrs[n] for r in records] for n in layout.scene_attrs}},
+                        arrays, layout)

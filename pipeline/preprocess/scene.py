@@ -8,11 +8,11 @@ import numpy as np
 
 from ssl_lanes.errors import DataError
 
-from ..constants import OBS_STEPS, TOTAL_STEPS
+from ..constants import OBS_STEPS
 from ..types import ForecastingSequence
 from .config import PreprocessConfig
 
-LAST_OBS = OBS_STEPS - 1  # step 19, the scene's "now"
+LAST_OBS = OBS_STEPS - 1  # step 19, Argoverse v1's "now" (cfg.obs_steps - 1 in general)
 
 
 def scene_rotation(theta: float) -> np.ndarray:
@@ -57,15 +57,17 @@ class SceneActors:
         return int(self.track_idcs.shape[0])
 
 
-def _agent_heading_points(seq: ForecastingSequence) -> tuple[np.ndarray, np.ndarray]:
-    """AGENT positions at steps 18 and 19, or DataError naming the sequence's source."""
+def _agent_heading_points(seq: ForecastingSequence, last: int = LAST_OBS
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """AGENT positions at steps last − 1 and last, or DataError naming the sequence's source."""
     lo, hi = np.searchsorted(seq.row_track, [0, 1])
     steps = seq.row_step[lo:hi]
-    at = np.searchsorted(steps, [LAST_OBS - 1, LAST_OBS])
-    for step, k in zip((LAST_OBS - 1, LAST_OBS), at, strict=True):
+    at = np.searchsorted(steps, [last - 1, last])
+    for step, k in zip((last - 1, last), at, strict=True):
         if k >= steps.size or steps[k] != step:
             raise DataError(seq.source, f"AGENT track has no sample at step {step} (of "
-                            f"{seq.num_steps} timestamps); steps 18 and 19 define the scene frame")
+                            f"{seq.num_steps} timestamps); steps {last - 1} and {last} define "
+                            "the scene frame")
     return seq.xy[lo + at[0]], seq.xy[lo + at[1]]
 
 
@@ -77,11 +79,15 @@ def normalise_scene(seq: ForecastingSequence, cfg: PreprocessConfig,
     sample at step 19 whose scene position lies in `cfg.pred_range`, in track order. History = the
     longest run of consecutive steps ending at 19. Rows at steps beyond the stored window (≥ 20
     without future, ≥ 50 with) are ignored. A stationary AGENT (p18 = p19) gets θ = π.
+    Step numbers are Argoverse v1's: in general 19 is `cfg.obs_steps − 1`, 20 `cfg.obs_steps`
+    and 50 `cfg.obs_steps + cfg.future_steps` (Argoverse 2: 49, 50, 110).
     """
-    p18, p19 = _agent_heading_points(seq)
+    obs_steps = cfg.obs_steps
+    last = obs_steps - 1
+    p18, p19 = _agent_heading_points(seq, last)
     orig = np.array(p19, dtype=np.float64)
     theta = float(np.pi - np.arctan2(p18[1] - p19[1], p18[0] - p19[0]))
-    width = TOTAL_STEPS if with_future else OBS_STEPS
+    width = obs_steps + cfg.future_steps if with_future else obs_steps
 
     tracks, steps, xy = seq.row_track, seq.row_step, seq.xy
     inside = steps < width
@@ -93,27 +99,27 @@ def normalise_scene(seq: ForecastingSequence, cfg: PreprocessConfig,
     valid[tracks, steps] = True
 
     x_min, x_max, y_min, y_max = cfg.pred_range
-    now = pos[:, LAST_OBS]
-    keep = (valid[:, LAST_OBS] & (now[:, 0] >= x_min) & (now[:, 0] <= x_max)
+    now = pos[:, last]
+    keep = (valid[:, last] & (now[:, 0] >= x_min) & (now[:, 0] <= x_max)
             & (now[:, 1] >= y_min) & (now[:, 1] <= y_max))
     idx = np.flatnonzero(keep)
     pos = np.take(pos, idx, axis=0)
     valid = np.take(valid, idx, axis=0)
 
     # run[t] = steps t..19 all valid: the history run ending at 19
-    run = np.logical_and.accumulate(valid[:, LAST_OBS::-1], axis=1)[:, ::-1]
-    hist = pos[:, :OBS_STEPS]
-    feats = np.zeros((idx.size, OBS_STEPS, 3), dtype=np.float32)
+    run = np.logical_and.accumulate(valid[:, last::-1], axis=1)[:, ::-1]
+    hist = pos[:, :obs_steps]
+    feats = np.zeros((idx.size, obs_steps, 3), dtype=np.float32)
     feats[:, 1:, :2] = (hist[:, 1:] - hist[:, :-1]) * run[:, :-1, None]
     feats[:, :, 2] = run
 
     future = future_valid = None
     if with_future:
-        future_valid = np.ascontiguousarray(valid[:, OBS_STEPS:])
-        future = pos[:, OBS_STEPS:].astype(np.float32)
+        future_valid = np.ascontiguousarray(valid[:, obs_steps:])
+        future = pos[:, obs_steps:].astype(np.float32)
     return SceneActors(
         orig=orig, theta=theta, track_idcs=idx.astype(np.int32),
         object_types=np.take(seq.object_types, idx).astype(np.int8),
-        feats=feats, ctrs=pos[:, LAST_OBS].astype(np.float32),
+        feats=feats, ctrs=pos[:, last].astype(np.float32),
         future=future, future_valid=future_valid,
     )

@@ -1,6 +1,8 @@
 """The `preprocess` stage: one split of a dataset root → Parquet shards + a report.
 
-The parent process streams raw CSV bytes (folder in id order, tarball in archive order), cuts
+The dataset adapter (pipeline/datasets.py: Argoverse v1 CSVs or Argoverse 2 scenario files) lists
+the split's raw items and parses them; the stage does not know which one it has. The parent
+process streams raw CSV bytes (folder in id order, tarball in archive order), cuts
 them into shards of `shard_size` sequences and hands each shard to a worker process, with at
 most two shards per worker in flight so memory stays bounded whatever the split size. Workers
 parse maps once each (cached), parse `row_group_size` CSVs per pyarrow call, and stream row
@@ -30,10 +32,8 @@ from ssl_lanes.errors import DataError
 from ssl_lanes.files import atomic_folder
 from ssl_lanes.params import PreprocessParams
 
-from ..argoverse.dataset import ArgoverseDataset
-from ..argoverse.forecasting import iter_raw, parse_forecasting_batch
-from ..constants import SPLIT_STEPS
-from ..shards import ShardWriter
+from ..datasets import DatasetAdapter, open_dataset
+from ..shards import ShardLayout, ShardWriter
 from ..types import Split
 from .config import PreprocessConfig
 from .record import preprocess_scene, records_table
@@ -42,9 +42,20 @@ REPORT_FILE = "report.json"
 PHASES = ("parse", "compute", "write")
 
 
-def preprocess_config(p: PreprocessParams) -> PreprocessConfig:
+def preprocess_config(p: PreprocessParams, dataset: DatasetAdapter | None = None
+                      ) -> PreprocessConfig:
+    """The per-scene settings of `p`, with the dataset's horizons (Argoverse v1's without one)."""
+    horizons = {} if dataset is None else {"obs_steps": dataset.obs_steps,
+                                           "future_steps": dataset.future_steps}
     return PreprocessConfig(pred_range=p.pred_range, num_scales=p.num_scales,
-                            cross_dist=p.cross_dist, cross_angle=math.radians(p.cross_angle_deg))
+                            cross_dist=p.cross_dist, cross_angle=math.radians(p.cross_angle_deg),
+                            **horizons)
+
+
+def shard_layout(dataset: DatasetAdapter) -> ShardLayout:
+    """What the dataset's shards hold: its horizons and optional columns."""
+    return ShardLayout(obs_steps=dataset.obs_steps, future_steps=dataset.future_steps,
+                       scene_attrs=dataset.scene_attrs, actor_attrs=dataset.track_attrs)
 
 
 @dataclass
@@ -61,25 +72,26 @@ class _Job:
     split: str
     out: str
     params: PreprocessParams
+    data_format: str = "argoverse1"  # resolved (never auto)
 
 
-def _process_shard(job: _Job, index: int, files: list[tuple[str, bytes]]) -> ShardResult:
-    dataset = ArgoverseDataset(Path(job.root))
-    cfg = preprocess_config(job.params)
+def _process_shard(job: _Job, index: int, files: list) -> ShardResult:
+    dataset = open_dataset(Path(job.root), job.data_format)
+    cfg = preprocess_config(job.params, dataset)
+    layout = shard_layout(dataset)
     with_future = job.split != Split.TEST.value
     res = ShardResult(index)
-    writer = ShardWriter(Path(job.out) / f"part-{index:05d}.parquet")
+    writer = ShardWriter(Path(job.out) / f"part-{index:05d}.parquet", layout=layout)
     try:
         for lo in range(0, len(files), job.params.row_group_size):
             t0 = time.perf_counter()
-            parsed = parse_forecasting_batch(files[lo:lo + job.params.row_group_size],
-                                             SPLIT_STEPS[job.split])
+            parsed = dataset.parse_batch(files[lo:lo + job.params.row_group_size], job.split)
             t1 = time.perf_counter()
             records, track_ids = [], []
             for item in parsed:
                 # A map error (MapError) is the city's, not this sequence's: it fails the stage
                 # even under on_error: skip, so the map is loaded outside the skip handler.
-                city_map = None if isinstance(item, DataError) else dataset.city_map(item.city)
+                city_map = None if isinstance(item, DataError) else dataset.scene_map(item)
                 try:
                     if isinstance(item, DataError):
                         raise item
@@ -93,7 +105,7 @@ def _process_shard(job: _Job, index: int, files: list[tuple[str, bytes]]) -> Sha
                 track_ids.append([item.track_ids[t] for t in rec.actors.track_idcs])
             t2 = time.perf_counter()
             if records:
-                writer.write(records_table(records, track_ids))
+                writer.write(records_table(records, track_ids, layout))
             res.scenes += len(records)
             t3 = time.perf_counter()
             for phase, dt in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2), strict=True):
@@ -113,13 +125,12 @@ def _init_worker(job: _Job) -> None:
     _JOB = job
 
 
-def _run_in_worker(task: tuple[int, list[tuple[str, bytes]]]) -> ShardResult:
+def _run_in_worker(task: tuple[int, list]) -> ShardResult:
     assert _JOB is not None
     return _process_shard(_JOB, *task)
 
 
-def _shards(raw: Iterator[tuple[str, bytes]], size: int
-            ) -> Iterator[tuple[int, list[tuple[str, bytes]]]]:
+def _shards(raw: Iterator, size: int) -> Iterator[tuple[int, list]]:
     index = 0
     while chunk := list(islice(raw, size)):
         yield index, chunk
@@ -151,27 +162,30 @@ class SplitReport:
 
 
 def preprocess_split(root: str | Path, split: str, params: PreprocessParams,
-                     workers: int | None = None, progress: bool = True) -> SplitReport:
-    """Preprocess one split of `root` into `params.out/<split>/` (replacing it)."""
+                     workers: int | None = None, progress: bool = True,
+                     data_format: str = "auto") -> SplitReport:
+    """Preprocess one split of `root` (read by the `data_format` adapter: auto | argoverse1 |
+    argoverse2) into `params.out/<split>/` (replacing it)."""
     split = Split(split).value
-    dataset = ArgoverseDataset(Path(root))
+    dataset = open_dataset(Path(root), data_format)
     if dataset.split_source(split) is None:
-        raise DataError(root, f"no {split} split (neither its CSV folder nor its tarball)")
+        what = "CSV folder" if dataset.format == "argoverse1" else "scenario folder"
+        raise DataError(root, f"no {split} split (neither its {what} nor its tarball)")
     out = Path(params.out) / split
     workers = workers or params.workers or os.cpu_count() or 1
     with atomic_folder(out) as tmp:  # one writer; the path holds the old or the new split
-        report = _preprocess_into(tmp, root, split, params, workers, progress)
+        report = _preprocess_into(tmp, dataset, split, params, workers, progress)
     return report
 
 
-def _preprocess_into(tmp: Path, root: str | Path, split: str, params: PreprocessParams,
+def _preprocess_into(tmp: Path, dataset: DatasetAdapter, split: str, params: PreprocessParams,
                      workers: int, progress: bool) -> SplitReport:
     """Write the shards and report.json of `split` into the (empty) folder `tmp`."""
-    job = _Job(str(root), split, str(tmp), params)
+    job = _Job(str(dataset.root), split, str(tmp), params, dataset.format)
     start = time.perf_counter()
     results: list[ShardResult] = []
     bar = tqdm(desc=f"preprocess {split}", unit="scene", disable=not progress, smoothing=0.05)
-    tasks = _shards(iter_raw(root, split), params.shard_size)
+    tasks = _shards(dataset.iter_raw(split), params.shard_size)
     try:
         if workers == 1:
             for index, files in tasks:
