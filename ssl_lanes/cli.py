@@ -11,13 +11,14 @@ import dataclasses
 import json
 import os
 import sys
+import typing
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 
 from .errors import SSLLanesError
 from .files import atomic_write_json
-from .params import Params, load_params
+from .params import Device, Params, SynthProfileName, load_params
 
 
 def _cmd_synth(args: argparse.Namespace, params: Params) -> int:
@@ -126,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     synth = sub.add_parser("synth", help="write the synthetic two-city dataset (Argoverse layout)")
-    synth.add_argument("--profile", choices=["tiny", "default", "dense"])
+    synth.add_argument("--profile", choices=typing.get_args(SynthProfileName))
     synth.add_argument("--seed", type=int)
     synth.add_argument("--out", help="dataset root to (re)create")
     for split in ("train", "val", "test"):
@@ -164,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="Argoverse metrics of the exported model on val")
     ev.add_argument("--model", help="exported model (default: <train.out>/model.pt)")
-    ev.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    ev.add_argument("--device", default="auto", choices=typing.get_args(Device))
     ev.set_defaults(func=_cmd_evaluate)
 
     validate = sub.add_parser("validate", help="check an Argoverse v1 dataset root")

@@ -18,9 +18,32 @@ from .errors import ConfigError
 
 T = TypeVar("T")
 
+# ---- choice types: every field with a fixed set of values is one of these Literals, checked once
+# here, when params.yaml is read (`load_params`); the code that consumes a field does not re-check.
+
 #: A pretext task's decoder: `linear` (the paper's linear transformation Θ_ss; the reference's one
 #: `nn.Linear`) or `mlp` (LinearRes + linear, the shape of LaneGCN's prediction heads).
 HeadKind = Literal["linear", "mlp"]
+#: The named synthetic datasets (`pipeline/synth/profiles.py`).
+SynthProfileName = Literal["tiny", "default", "dense"]
+#: A bad raw sequence fails the split, or is skipped and listed in the split's report.
+OnError = Literal["fail", "skip"]
+#: Scene rotation during training: none, uniform random, or the paper's 12 × 30°.
+Rotation = Literal["none", "random", "discrete12"]
+Device = Literal["auto", "cpu", "cuda"]
+CityName = Literal["MIA", "PIT"]
+#: Lane masking: ⌊ratio · n⌋ nodes of every lane, or of every scene whatever their lane.
+MaskMode = Literal["lane", "random"]
+#: Units of the reconstructed centres: scene-frame metres / 100, or metres (the literal rule).
+CentreUnits = Literal["range", "metres"]
+D2ILoss = Literal["regression", "classification"]
+SuccessPositives = Literal["anywhere", "radius"]
+NoiseTarget = Literal["agents", "lanes"]
+ManeuverBalance = Literal["none", "straight2x"]
+#: The pretext tasks of the paper, in registry order (`train/pretext/__init__.py: TASKS`).
+PretextTaskName = Literal["mask", "d2i", "maneuver", "success"]
+#: `pretext`: one task or `none` (the baseline); a list of tasks is `tuple[PretextTaskName, ...]`.
+PretextName = Literal["none", PretextTaskName]
 
 
 @dataclass(frozen=True)
@@ -36,7 +59,7 @@ class DataParams:
 class SynthParams:
     """`ssl-lanes synth`: the embedded synthetic two-city dataset."""
 
-    profile: str = "default"
+    profile: SynthProfileName = "default"
     seed: int = 0
     out: str = "data/synthetic"
     #: Per-split sequence counts; None keeps the profile's preset.
@@ -53,15 +76,13 @@ class PreprocessParams:
     shard_size: int = 2048  # scenes per shard file (≈ 100 shards for the full train split)
     row_group_size: int = 128  # scenes per Parquet row group
     workers: int = 0  # 0 = all cores
-    on_error: str = "fail"  # fail | skip (skipped sequences are listed in the split's report)
+    on_error: OnError = "fail"  # skipped sequences are listed in the split's report
     pred_range: tuple[float, float, float, float] = (-100.0, 100.0, -100.0, 100.0)
     num_scales: int = 6
     cross_dist: float = 6.0
     cross_angle_deg: float = 45.0
 
     def __post_init__(self) -> None:
-        if self.on_error not in ("fail", "skip"):
-            raise ConfigError(f"preprocess.on_error must be fail or skip, got {self.on_error!r}")
         if self.shard_size < 1 or self.row_group_size < 1:
             raise ConfigError("preprocess.shard_size and row_group_size must be >= 1")
 
@@ -143,43 +164,40 @@ class MaskParams:
     """`mask`: lane-masking pretext (docs/method.md#lane-masking)."""
 
     ratio: float = 0.4  # m_a: fraction of each lane's nodes masked (random mode: of all nodes)
-    mode: str = "lane"  # lane | random
+    mode: MaskMode = "lane"
     seg_weight: float = 0.7
     ctr_weight: float = 0.3
     #: Units of the reconstructed centres: `range` (scene-frame metres / 100, the ±100 m crop ≈ ±1,
     #: like the segment vectors) or `metres` (the literal rule: an MSE of ~10³ m² that dominates
     #: the total loss).
-    ctr_units: Literal["range", "metres"] = "range"
+    ctr_units: CentreUnits = "range"
     head: HeadKind = "linear"
 
     def __post_init__(self) -> None:
-        if self.mode not in ("lane", "random") or not 0.0 < self.ratio < 1.0:
-            raise ConfigError("mask.mode must be lane or random and mask.ratio in (0, 1)")
+        if not 0.0 < self.ratio < 1.0:
+            raise ConfigError("mask.ratio must be in (0, 1)")
 
 
 @dataclass(frozen=True)
 class D2IParams:
     """`d2i`: distance-to-intersection pretext (docs/labels.md#distance-to-intersection)."""
 
-    loss: str = "regression"  # regression (on 1/d) | classification (bins 1, 2, 3, 4, >= 5)
+    #: regression (on 1/d) | classification (bins 1, 2, …, max_hops − 1, ≥ max_hops)
+    loss: D2ILoss = "regression"
     max_hops: int = 5
     head: HeadKind = "linear"
 
     def __post_init__(self) -> None:
-        if self.loss not in ("regression", "classification") or self.max_hops < 1:
-            raise ConfigError("d2i.loss must be regression or classification, max_hops >= 1")
+        if self.max_hops < 1:
+            raise ConfigError("d2i.max_hops must be >= 1")
 
 
 @dataclass(frozen=True)
 class ManeuverTaskParams:
     """`maneuver`: maneuver-classification pretext (labels from the maneuvers stage)."""
 
-    class_weights: str = "none"  # none | inverse_frequency
+    class_weights: Literal["none", "inverse_frequency"] = "none"
     head: HeadKind = "linear"
-
-    def __post_init__(self) -> None:
-        if self.class_weights not in ("none", "inverse_frequency"):
-            raise ConfigError("maneuver.class_weights must be none or inverse_frequency")
 
 
 @dataclass(frozen=True)
@@ -193,7 +211,7 @@ class SuccessParams:
     beta: float = 4.0
     #: `anywhere`: every node within epsilon of the AGENT's end is a positive, however far from
     #: the AGENT (the reference); `radius`: only candidates within `radius` can be positives.
-    positives: Literal["anywhere", "radius"] = "anywhere"
+    positives: SuccessPositives = "anywhere"
     head: HeadKind = "linear"
 
 
@@ -214,20 +232,20 @@ class TrainParams:
     #: loss (prediction included): Σ exp(−s)·L + s.
     pretext_weighting: Literal["fixed", "uncertainty"] = "fixed"
     seed: int = 0
-    device: str = "auto"  # auto | cpu | cuda
+    device: Device = "auto"
     amp: bool = False  # bfloat16/float16 autocast on CUDA
     num_workers: int = 1  # DataLoader worker processes per training process
-    rotation: str = "none"  # none | random | discrete12 (the paper's 12 × 30°)
+    rotation: Rotation = "none"
     #: Train on exactly this fraction of the train split: one fixed subset chosen by seq id,
     #: the same for every seed (the paper's "25 % of train" is 0.25).
     fraction: float = 1.0
     #: New-domain training: every scene of this city plus `other_city_fraction` of the other
     #: (the paper: 100 % PIT + 20 % MIA); None = both cities in full.
-    city: Literal["MIA", "PIT"] | None = None
+    city: CityName | None = None
     other_city_fraction: float = 0.2
     #: straight2x: maintain-speed scenes twice as frequent as each other maneuver class (the
     #: paper's imbalanced training; needs the maneuver labels).
-    maneuver_balance: Literal["none", "straight2x"] = "none"
+    maneuver_balance: ManeuverBalance = "none"
     checkpoint_every: int = 100  # steps
     log_every: int = 20  # steps
     val_every: int = 0  # steps between validation passes; 0 = only at the end
@@ -237,10 +255,6 @@ class TrainParams:
     init_map: Literal["none", "pretrain"] = "none"
 
     def __post_init__(self) -> None:
-        if self.rotation not in ("none", "random", "discrete12"):
-            raise ConfigError("train.rotation must be none, random or discrete12")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ConfigError("train.device must be auto, cpu or cuda")
         if not 0.0 < self.fraction <= 1.0 or self.batch_size < 1:
             raise ConfigError("train.fraction must be in (0, 1] and batch_size >= 1")
         if not 0.0 <= self.other_city_fraction <= 1.0:
@@ -266,7 +280,7 @@ class PretrainParams:
     lr_after: float = 1e-4
     pretext_weight: float = 1.0
     seed: int = 0
-    rotation: Literal["none", "random", "discrete12"] = "none"
+    rotation: Rotation = "none"
     mask: MaskParams = field(default_factory=MaskParams)
 
     def __post_init__(self) -> None:
@@ -281,24 +295,24 @@ class EvaluateParams:
     out: str = "results/evaluate"
     batch_size: int = 32
     noise_sigma: float = 0.0  # docs/method.md#validation-noise; 0 = off
-    noise_target: str = "agents"  # agents | lanes
+    noise_target: NoiseTarget = "agents"
     noise_prob: float = 0.25  # probability an agent track / lane node is perturbed
     figure_scenes: int = 4
     seed: int = 0
-    city: Literal["MIA", "PIT"] | None = None  # score this city's validation scenes only
+    city: CityName | None = None  # score this city's validation scenes only
     #: difficult: only turning and lane-changing scenes (by maneuver pseudo-label);
     #: difficult_truth: the same by the synthetic generator's ground truth.
     subset: Literal["all", "difficult", "difficult_truth"] = "all"
 
     def __post_init__(self) -> None:
-        if self.noise_target not in ("agents", "lanes"):
-            raise ConfigError("evaluate.noise_target must be agents or lanes")
+        if self.noise_sigma < 0 or not 0.0 <= self.noise_prob <= 1.0:
+            raise ConfigError("evaluate.noise_sigma must be >= 0 and noise_prob in [0, 1]")
         if self.figure_scenes < 1:  # scenes.png is a declared output of the stage
             raise ConfigError("evaluate.figure_scenes must be >= 1")
 
 
-#: Pretext tasks of the paper; `none` trains the baseline.
-PRETEXT_TASKS = ("none", "mask", "d2i", "maneuver", "success")
+#: The pretext tasks (`PretextTaskName`); `pretext: none` trains the baseline.
+PRETEXT_TASKS: tuple[str, ...] = typing.get_args(PretextTaskName)
 
 
 @dataclass(frozen=True)
@@ -309,7 +323,7 @@ class Params:
     maneuvers: ManeuverParams = field(default_factory=ManeuverParams)
     #: none | mask | d2i | maneuver | success, or a list of tasks trained together, e.g.
     #: `dvc exp run -S 'pretext=[mask,success]'` (weighted by `train.pretext_weighting`).
-    pretext: str | tuple[str, ...] = "none"
+    pretext: PretextName | tuple[PretextTaskName, ...] = "none"
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     mask: MaskParams = field(default_factory=MaskParams)
@@ -321,15 +335,10 @@ class Params:
     evaluate: EvaluateParams = field(default_factory=EvaluateParams)
 
     def __post_init__(self) -> None:
-        names = (self.pretext,) if isinstance(self.pretext, str) else tuple(self.pretext)
-        tasks = PRETEXT_TASKS[1:]
-        if isinstance(self.pretext, str) and self.pretext not in PRETEXT_TASKS:
-            raise ConfigError(f"pretext must be one of {', '.join(PRETEXT_TASKS)} or a list of "
-                              f"tasks, got {self.pretext!r}")
         if not isinstance(self.pretext, str) and (
-                not names or any(n not in tasks for n in names) or len(set(names)) < len(names)):
-            raise ConfigError(f"pretext: a list must name distinct tasks among "
-                              f"{', '.join(tasks)}, got {list(names)}")
+                not self.pretext or len(set(self.pretext)) < len(self.pretext)):
+            raise ConfigError(f"pretext: a list must name one or more distinct tasks among "
+                              f"{', '.join(PRETEXT_TASKS)}, got {list(self.pretext)}")
 
     @property
     def pretext_tasks(self) -> tuple[str, ...]:
@@ -371,9 +380,17 @@ def _check_scalar(hint: Any, value: Any, where: str) -> Any:
             return float(value)
         if t in (int, str, bool) and type(value) is t:
             return value
-    names = " | ".join(" | ".join(map(str, typing.get_args(t))) if typing.get_origin(t) is Literal
-                       else getattr(t, "__name__", str(t)) for t in args)
-    raise ConfigError(f"{where}: expected {names}, got {value!r}")
+    raise ConfigError(f"{where}: expected {' | '.join(map(_type_name, args))}, got {value!r}")
+
+
+def _type_name(t: Any) -> str:
+    """`a | b` for a Literal, `a list of (…)` for `tuple[X, ...]`, else the type's name."""
+    if typing.get_origin(t) is Literal:
+        return " | ".join(map(str, typing.get_args(t)))
+    items = typing.get_args(t)
+    if typing.get_origin(t) is tuple and len(items) == 2 and items[1] is Ellipsis:
+        return f"a list of ({_type_name(items[0])})"
+    return getattr(t, "__name__", str(t))
 
 
 def _build(cls: type[T], raw: Any, where: str) -> T:
@@ -404,4 +421,8 @@ def load_params(path: str | Path = "params.yaml") -> Params:
         raw = yaml.safe_load(p.read_text()) or {}
     except yaml.YAMLError as exc:
         raise ConfigError(f"{p}: not valid YAML ({exc})") from None
-    return _build(Params, raw, str(p))
+    try:
+        return _build(Params, raw, str(p))
+    except ConfigError as exc:  # a section's own check (__post_init__) names no file
+        msg = str(exc)
+        raise ConfigError(msg if msg.startswith(f"{p}: ") else f"{p}: {msg}") from None

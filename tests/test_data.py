@@ -285,8 +285,6 @@ def test_noise(data: Path) -> None:
     out = perturb_scene(scene, Noise(0.2, "lanes", 0.0), np.random.default_rng(0))
     for key in GEOMETRY:
         np.testing.assert_array_equal(out[key], scene[key])
-    with pytest.raises(ConfigError):
-        Noise(0.2, "roads")
 
 
 def test_maneuver_join(data: Path) -> None:
@@ -326,8 +324,6 @@ def test_test_split_has_no_future(data: Path) -> None:
 
 
 def test_bad_options(data: Path) -> None:
-    with pytest.raises(ConfigError):
-        ShardDataset(data / "shards/train", rotation="quarter")
     with pytest.raises(ConfigError):
         ShardDataset(data / "shards/train", rank=2, world_size=2)
     with pytest.raises(ConfigError, match="multiple of the batch size"):

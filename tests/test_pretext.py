@@ -4,6 +4,7 @@ and each head learning its task on a frozen backbone."""
 from __future__ import annotations
 
 import math
+import typing
 from fractions import Fraction
 
 import numpy as np
@@ -19,6 +20,7 @@ from ssl_lanes.params import (
     ManeuverTaskParams,
     MaskParams,
     Params,
+    PretextTaskName,
     TrainParams,
     load_params,
 )
@@ -93,15 +95,22 @@ def model() -> SSLLanesNet:
 # ----------------------------------------------------------------------------- registry
 
 
+def test_registry_is_the_params_list_of_tasks() -> None:
+    """One list of tasks: the registry's keys are `PretextTaskName`'s, in order, each class named
+    by its key; `pretext` accepts exactly those (and none), alone or as a list."""
+    assert tuple(TASKS) == PRETEXT_TASKS == typing.get_args(PretextTaskName)
+    assert PRETEXT_TASKS == ("mask", "d2i", "maneuver", "success")
+    assert all(cls.name == name for name, cls in TASKS.items())
+    hints = typing.get_type_hints(Params)["pretext"]
+    assert typing.get_args(typing.get_args(hints)[0]) == ("none", *PRETEXT_TASKS)
+
+
 def test_build_every_task() -> None:
     params = Params()
-    assert set(TASKS) == set(PRETEXT_TASKS) - {"none"}
     assert build_pretext("none", params, params.model) is None
     for name in TASKS:
         task = build_pretext(name, params, params.model, class_counts=np.ones(NUM_MANEUVERS))
         assert isinstance(task, PretextTask) and task.name == name
-    with pytest.raises(ConfigError):
-        build_pretext("jigsaw", params, params.model)
     weighted = Params(pretext="maneuver",
                       maneuver=ManeuverTaskParams(class_weights="inverse_frequency"))
     with pytest.raises(ValueError, match="class_counts"):
@@ -509,7 +518,7 @@ def test_pretext_list_from_params_yaml(tmp_path) -> None:
     assert params.pretext_tasks == ("mask", "success") and params.pretext_name == "mask+success"
     path.write_text("pretext: d2i\n")
     assert load_params(path).pretext_tasks == ("d2i",)
-    for bad in ("[mask, mask]", "[none]", "[]", "[jigsaw]"):
+    for bad in ("[mask, mask]", "[none]", "[]", "[jigsaw]", "jigsaw"):
         path.write_text(f"pretext: {bad}\n")
         with pytest.raises(ConfigError, match="pretext"):
             load_params(path)

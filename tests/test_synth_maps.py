@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import typing
 from collections.abc import Sequence
 from dataclasses import fields
 
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from ssl_lanes.params import SynthProfileName
 from ssl_lanes.pipeline.synth.profiles import PROFILES
 from ssl_lanes.pipeline.synth.roads import RoadProfile, generate_city
 from ssl_lanes.pipeline.types import City, CityMap, LaneSegment, TurnDirection
@@ -73,6 +75,7 @@ def _lateral(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def test_profiles() -> None:
+    assert tuple(PROFILES) == typing.get_args(SynthProfileName)  # one table, the params' names
     tiny, default, dense = (PROFILES[n].roads for n in ("tiny", "default", "dense"))
     assert tiny.extent_m < default.extent_m < dense.extent_m
     assert 1000.0 <= default.extent_m <= 1500.0 and dense.extent_m >= 1500.0

@@ -61,7 +61,14 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ssl_lanes.errors import ConfigError, DataError
-from ssl_lanes.params import EvaluateParams, TrainParams
+from ssl_lanes.params import (
+    CityName,
+    EvaluateParams,
+    ManeuverBalance,
+    NoiseTarget,
+    Rotation,
+    TrainParams,
+)
 from ssl_lanes.pipeline.shards import (
     NUM_SCALES,
     SCALAR_FIELDS,
@@ -80,7 +87,6 @@ SCENE_COLUMNS: tuple[str, ...] = (
     "intersect", "lane_idcs", "d2i", *(f"pre_{s}" for s in range(NUM_SCALES)),
     *(f"suc_{s}" for s in range(NUM_SCALES)), "left", "right",
 )
-ROTATIONS = ("none", "random", "discrete12")
 _MASK64 = (1 << 64) - 1
 # hash stream tags: independent draws from the same (seq_id, seed)
 _FRACTION, _ROTATION, _NOISE = 1, 2, 3
@@ -88,7 +94,6 @@ _FRACTION, _ROTATION, _NOISE = 1, 2, 3
 
 #: The paper's "difficult" maneuvers: turns and lane changes.
 DIFFICULT = (Maneuver.TURN_LEFT, Maneuver.TURN_RIGHT, Maneuver.LANE_CHANGE)
-BALANCES = ("none", "straight2x")
 
 
 @dataclass(frozen=True)
@@ -107,18 +112,16 @@ class SceneSelection:
     """
 
     fraction: float = 1.0
-    city: str | None = None
+    city: CityName | None = None
     other_city_fraction: float = 1.0
     classes: tuple[int, ...] | None = None
-    balance: str = "none"
+    balance: ManeuverBalance = "none"
     label_column: str = "maneuver"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.fraction <= 1.0 or not 0.0 <= self.other_city_fraction <= 1.0:
             raise ConfigError("selection: fraction must be in (0, 1], "
                               "other_city_fraction in [0, 1]")
-        if self.balance not in BALANCES:
-            raise ConfigError(f"selection: balance must be one of {', '.join(BALANCES)}")
 
     @property
     def needs_labels(self) -> bool:
@@ -167,15 +170,12 @@ def _take(seq_ids: np.ndarray, among: np.ndarray, fraction: float) -> np.ndarray
 
 @dataclass(frozen=True)
 class Noise:
-    """Validation noise (docs/method.md#validation-noise): σ (m), agents | lanes, pick prob."""
+    """Validation noise (docs/method.md#validation-noise): σ (m), agents | lanes, pick prob
+    (checked in `EvaluateParams`)."""
 
     sigma: float
-    target: str = "agents"
+    target: NoiseTarget = "agents"
     prob: float = 0.25
-
-    def __post_init__(self) -> None:
-        if self.target not in ("agents", "lanes") or self.sigma < 0 or not 0 <= self.prob <= 1:
-            raise ConfigError("noise: target must be agents or lanes, sigma >= 0, prob in [0, 1]")
 
 
 def _mix64(x: np.ndarray) -> np.ndarray:
@@ -260,14 +260,12 @@ class ShardDataset(IterableDataset):
     """Scenes of one split folder of shards, streamed by row group (see the module docstring)."""
 
     def __init__(self, folder: str | Path, *, shuffle: bool = True, seed: int = 0,
-                 selection: SceneSelection | None = None, rotation: str = "none",
+                 selection: SceneSelection | None = None, rotation: Rotation = "none",
                  noise: Noise | None = None,
                  labels: pa.Table | None = None, rank: int | None = None,
                  world_size: int | None = None, drop_remainder: bool | None = None,
                  mix_units: int = 2, block_size: int = 256,
                  columns: Sequence[str] = SCENE_COLUMNS) -> None:
-        if rotation not in ROTATIONS:
-            raise ConfigError(f"rotation must be one of {', '.join(ROTATIONS)}, got {rotation!r}")
         if mix_units < 1 or block_size < 1:
             raise ConfigError("mix_units and block_size must be >= 1")
         ddp = dist.is_available() and dist.is_initialized()

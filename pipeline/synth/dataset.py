@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ssl_lanes.errors import ConfigError
 from ssl_lanes.files import atomic_folder
+from ssl_lanes.params import SynthProfileName
 
 from ..argoverse.forecasting import write_forecasting_csv
 from ..argoverse.map_files import write_map_files
@@ -163,12 +163,10 @@ def _generate_into(tmp: Path, out: Path, profile: str, seed: int, spec: SynthPro
     return summary
 
 
-def generate_dataset(out: str | Path, profile: str = "default", seed: int = 0,
+def generate_dataset(out: str | Path, profile: SynthProfileName = "default", seed: int = 0,
                      counts: dict[str, int | None] | None = None,
                      workers: int | None = None) -> SynthSummary:
     """Generate the dataset root `out` (replacing it) and return what was written."""
-    if profile not in PROFILES:
-        raise ConfigError(f"unknown synth profile {profile!r} (choose from {', '.join(PROFILES)})")
     spec = PROFILES[profile]
     n = {s: getattr(spec, s) for s in SPLITS}
     n.update({k: v for k, v in (counts or {}).items() if v is not None})

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ssl_lanes.params import SynthProfileName
+
 from .roads import RoadProfile
 from .traffic import TrafficProfile
 
@@ -25,7 +27,8 @@ class SynthProfile:
     mia_fraction: float = 0.5  # probability that a sequence is drawn in MIA (else PIT)
 
 
-PROFILES: dict[str, SynthProfile] = {
+#: One profile per `SynthProfileName` (tests/test_synth_maps.py checks the keys).
+PROFILES: dict[SynthProfileName, SynthProfile] = {
     # tests: a small city, few actors
     "tiny": SynthProfile(roads=RoadProfile(extent_m=400.0, density=0.6),
                          traffic=TrafficProfile(min_others=5, max_others=8),

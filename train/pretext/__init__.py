@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ssl_lanes.errors import ConfigError
-from ssl_lanes.params import ModelConfig, Params
+from ssl_lanes.params import ModelConfig, Params, PretextTaskName
 
 from .base import PretextTask, attach_pretext
 from .combined import CombinedPretext, UncertaintyWeighting
@@ -14,11 +13,13 @@ from .maneuver import ManeuverClassification
 from .masking import LaneMasking
 from .success import SuccessClassification
 
-TASKS: dict[str, type[PretextTask]] = {
-    LaneMasking.name: LaneMasking,
-    DistanceToIntersection.name: DistanceToIntersection,
-    ManeuverClassification.name: ManeuverClassification,
-    SuccessClassification.name: SuccessClassification,
+#: The task of each name of `ssl_lanes.params.PretextTaskName` (the one list of pretext tasks;
+#: tests/test_pretext.py checks that the keys are its names, in its order, and each class's `name`).
+TASKS: dict[PretextTaskName, type[PretextTask]] = {
+    "mask": LaneMasking,
+    "d2i": DistanceToIntersection,
+    "maneuver": ManeuverClassification,
+    "success": SuccessClassification,
 }
 
 
@@ -26,11 +27,8 @@ def build_pretext(name: str | tuple[str, ...], params: Params, model_config: Mod
                   class_counts: np.ndarray | None = None) -> PretextTask | None:
     """The task `name` configured from `params` ("none" or () → None; several names → one
     `CombinedPretext`); `class_counts` (per maneuver class, train split) is needed by maneuver
-    with inverse-frequency class weights."""
+    with inverse-frequency class weights. Names come checked from `Params.pretext`."""
     names = (() if name == "none" else (name,)) if isinstance(name, str) else tuple(name)
-    unknown = [n for n in names if n not in TASKS]
-    if unknown:
-        raise ConfigError(f"pretext must be none or among {', '.join(TASKS)}, got {unknown[0]!r}")
     tasks = [TASKS[n].from_params(params, model_config, class_counts) for n in names]
     if not tasks:
         return None

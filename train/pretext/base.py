@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import ClassVar
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ssl_lanes.params import ModelConfig, Params
+from ssl_lanes.params import HeadKind, ModelConfig, Params
 
 from ..batch import SceneBatch
 from ..layers import LinearRes
@@ -25,7 +26,7 @@ class PretextTask(nn.Module, ABC):
     not part of its inference weights.
     """
 
-    name: ClassVar[str]
+    name: ClassVar[str]  # a single task's: its `PretextTaskName`
 
     @classmethod
     @abstractmethod
@@ -63,14 +64,14 @@ def mlp_head(n_in: int, n_out: int) -> nn.Sequential:
     return nn.Sequential(LinearRes(n_in, n_in), nn.Linear(n_in, n_out))
 
 
-def decoder(n_in: int, n_out: int, kind: str = "linear") -> nn.Module:
+_DECODERS: dict[HeadKind, Callable[[int, int], nn.Module]] = {"linear": nn.Linear,
+                                                              "mlp": mlp_head}
+
+
+def decoder(n_in: int, n_out: int, kind: HeadKind = "linear") -> nn.Module:
     """A task's decoder: `linear`, the paper's linear transformation Θ_ss (one `nn.Linear`, as
     in the reference), or `mlp` (`mlp_head`)."""
-    if kind == "linear":
-        return nn.Linear(n_in, n_out)
-    if kind == "mlp":
-        return mlp_head(n_in, n_out)
-    raise ValueError(f"pretext head must be linear or mlp, got {kind!r}")
+    return _DECODERS[kind](n_in, n_out)
 
 
 def upcast(x: Tensor) -> Tensor:

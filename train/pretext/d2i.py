@@ -7,7 +7,7 @@ import numpy as np
 import torch.nn.functional as F
 from torch import Tensor
 
-from ssl_lanes.params import ModelConfig, Params
+from ssl_lanes.params import D2ILoss, HeadKind, ModelConfig, Params
 
 from ..batch import SceneBatch
 from .base import PretextTask, decoder, masked_mean, upcast
@@ -33,11 +33,9 @@ class DistanceToIntersection(PretextTask):
 
     name = "d2i"
 
-    def __init__(self, n_map: int, loss: str = "regression", max_hops: int = 5,
-                 head: str = "linear") -> None:
+    def __init__(self, n_map: int, loss: D2ILoss = "regression", max_hops: int = 5,
+                 head: HeadKind = "linear") -> None:
         super().__init__()
-        if loss not in ("regression", "classification"):
-            raise ValueError(f"d2i loss must be regression or classification, got {loss!r}")
         self.kind, self.max_hops = loss, max_hops
         self.head = decoder(n_map, 1 if loss == "regression" else max_hops, head)
 

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ssl_lanes.params import ModelConfig, Params
+from ssl_lanes.params import HeadKind, ModelConfig, Params
 from ssl_lanes.pipeline.types import Maneuver
 
 from ..batch import SceneBatch
@@ -34,7 +34,7 @@ class ManeuverClassification(PretextTask):
     name = "maneuver"
 
     def __init__(self, n_actor: int, class_weight: Tensor | None = None,
-                 head: str = "linear") -> None:
+                 head: HeadKind = "linear") -> None:
         super().__init__()
         self.head = decoder(n_actor, NUM_MANEUVERS, head)
         self.register_buffer("class_weight", class_weight, persistent=False)

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ssl_lanes.params import ModelConfig, Params
+from ssl_lanes.params import CentreUnits, HeadKind, MaskMode, ModelConfig, Params
 
 from ..batch import SceneBatch
 from .base import PretextTask, decoder, masked_mean, upcast
@@ -51,16 +51,13 @@ class LaneMasking(PretextTask):
 
     name = "mask"
 
-    def __init__(self, n_map: int, ratio: float = 0.4, mode: str = "lane",
-                 seg_weight: float = 0.7, ctr_weight: float = 0.3, ctr_units: str = "range",
-                 head: str = "linear") -> None:
+    def __init__(self, n_map: int, ratio: float = 0.4, mode: MaskMode = "lane",
+                 seg_weight: float = 0.7, ctr_weight: float = 0.3,
+                 ctr_units: CentreUnits = "range", head: HeadKind = "linear") -> None:
         super().__init__()
-        if mode not in ("lane", "random") or ctr_units not in ("range", "metres"):
-            raise ValueError(f"mask mode must be lane or random, ctr_units range or metres, "
-                             f"got {mode!r}, {ctr_units!r}")
         self.ratio, self.mode = ratio, mode
         self.seg_weight, self.ctr_weight = seg_weight, ctr_weight
-        self.ctr_scale = 1.0 / RANGE_METRES if ctr_units == "range" else 1.0
+        self.ctr_scale = {"range": 1.0 / RANGE_METRES, "metres": 1.0}[ctr_units]
         self.seg = decoder(n_map, 2, head)
         self.ctr = decoder(n_map, 2, head)
 

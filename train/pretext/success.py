@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ssl_lanes.params import ModelConfig, Params
+from ssl_lanes.params import HeadKind, ModelConfig, Params, SuccessPositives
 
 from ..batch import SceneBatch
 from ..layers import Att, Linear, pair_index
@@ -16,7 +16,7 @@ from .base import PretextTask, decoder, upcast
 
 
 def success_targets(batch: SceneBatch, radius: float, epsilon: float,
-                    positives: str = "anywhere") -> tuple[Tensor, Tensor]:
+                    positives: SuccessPositives = "anywhere") -> tuple[Tensor, Tensor]:
     """Candidates and labels of every scene at once: (cand (K,) int64 node indices, target (K,)).
 
     Target 1 where the node centre is within `epsilon` of its scene's AGENT's last valid future
@@ -38,8 +38,6 @@ def success_targets(batch: SceneBatch, radius: float, epsilon: float,
     pick = near <= radius
     if positives == "anywhere":
         pick = pick | (goal <= epsilon)
-    elif positives != "radius":
-        raise ValueError(f"success positives must be anywhere or radius, got {positives!r}")
     cand = torch.nonzero(pick & (last >= 0)[scene]).squeeze(1)
     return cand, (goal[cand] <= epsilon).to(batch.node_ctrs.dtype)
 
@@ -52,7 +50,7 @@ class SuccessClassification(PretextTask):
 
     def __init__(self, n_map: int, n_actor: int, radius: float = 30.0, epsilon: float = 2.0,
                  att_dist: float = 8.0, alpha: float = 2.0, beta: float = 4.0,
-                 positives: str = "anywhere", head: str = "linear") -> None:
+                 positives: SuccessPositives = "anywhere", head: HeadKind = "linear") -> None:
         super().__init__()
         self.radius, self.epsilon, self.att_dist = radius, epsilon, att_dist
         self.alpha, self.beta, self.positives = alpha, beta, positives
