@@ -1,4 +1,10 @@
-"""`ssl-lanes validate ROOT`: check every forecasting CSV and map file of an Argoverse v1 root.
+"""`ssl-lanes validate ROOT`: check every scene and map file of a dataset root.
+
+The root is read through its dataset adapter (pipeline/datasets.py; `data.format`, auto by
+layout). Argoverse 2 roots: every scenario folder of every present split is parsed with its map;
+a problem is anything the readers reject (one line per scenario: an unreadable or truncated
+Parquet or map JSON, missing columns, no focal track, a folder without its map, a duplicate
+scenario id, a truncated archive). The rest of this docstring is about Argoverse v1 roots.
 
 Problems (exit code 1) are anything the readers reject: a malformed CSV, XML, JSON or npy; a
 table pair that disagrees with its XML; a truncated tarball; a duplicate sequence id; a missing
@@ -21,9 +27,9 @@ from tqdm import tqdm
 
 from ssl_lanes.errors import DataError
 
-from .argoverse import forecasting as fc
 from .argoverse import map_files as mf
 from .constants import MAP_DIR, SPLITS
+from .datasets import DatasetAdapter, open_dataset
 from .types import City, CityMap
 
 MAX_LISTED = 50
@@ -34,6 +40,7 @@ class ValidationReport:
     """What `validate_root` found; `problems` and `warnings` are (file, message) pairs."""
 
     root: str
+    data_format: str = "argoverse1"
     sequences: dict[str, int] = field(default_factory=dict)  # valid sequences per present split
     cities: dict[str, dict[str, int]] = field(default_factory=dict)  # split -> city -> count
     lanes: dict[str, int] = field(default_factory=dict)  # city -> lanes of its valid map
@@ -53,7 +60,7 @@ class ValidationReport:
 
     def format(self, max_listed: int = MAX_LISTED) -> str:
         """A human summary: counts per split and city, then warnings and problems (capped)."""
-        lines = [f"validate {self.root}"]
+        lines = [f"validate {self.root} ({self.data_format})"]
         for split in SPLITS:
             if split in self.sequences:
                 by_city = ", ".join(f"{c} {n}" for c, n in sorted(self.cities[split].items()))
@@ -61,8 +68,11 @@ class ValidationReport:
                              + (f" ({by_city})" if by_city else ""))
             else:
                 lines.append(f"  {split}: not present")
-        maps = ", ".join(f"{c} {n} lanes" for c, n in sorted(self.lanes.items()))
-        lines.append(f"  maps: {maps or 'none readable'}")
+        if self.data_format == "argoverse1":
+            maps = ", ".join(f"{c} {n} lanes" for c, n in sorted(self.lanes.items()))
+            lines.append(f"  maps: {maps or 'none readable'}")
+        else:
+            lines.append("  maps: one per scenario, read with it")
         for title, items in (("warnings", self.warnings), ("problems", self.problems)):
             if items:
                 lines.append(f"  {title} ({len(items)}):")
@@ -73,22 +83,21 @@ class ValidationReport:
         return "\n".join(lines)
 
 
-def _check_split(root: Path, split: str, report: ValidationReport) -> None:
-    source = fc.split_source(root, split)
-    if source is None:
+def _check_split(dataset: DatasetAdapter, split: str, report: ValidationReport) -> None:
+    if dataset.split_source(split) is None:
         return
-    total = sum(map(len, fc.scan_split(root, split))) if source.is_dir() else None
     cities: Counter[str] = Counter()
     valid = 0
     try:
-        with tqdm(total=total, desc=f"{split} CSVs", unit="file", disable=None,
+        total = dataset.count(split)
+        with tqdm(total=total, desc=f"{split} scenes", unit="scene", disable=None,
                   file=sys.stderr) as bar:
-            for results in fc.iter_split_results(root, split):
+            for results in dataset.iter_results(split):
                 for r in results:
                     if isinstance(r, DataError):  # duplicate ids too: the readers' own rule
                         report.problem(r)
                     else:
-                        cities[City(r.city).value] += 1
+                        cities[r.city.value] += 1
                         valid += 1
                 bar.update(len(results))
     except DataError as e:  # the tarball itself is broken: stop this split
@@ -179,26 +188,32 @@ def _check_map(map_dir: Path, city: City, used: bool, report: ValidationReport) 
     _map_warnings(city_map, xml, report)
 
 
-def validate_root(root: str | Path) -> ValidationReport:
-    """Check every CSV of every present split and both cities' map files under `root`."""
+def validate_root(root: str | Path, data_format: str = "auto") -> ValidationReport:
+    """Check every scene of every present split under `root`, and (Argoverse v1) both cities'
+    map files; `data_format`: auto | argoverse1 | argoverse2."""
     root = Path(root)
     report = ValidationReport(root=str(root))
     if not root.is_dir():
         report.problems.append((str(root), "dataset root is not a folder"))
         return report
+    dataset = open_dataset(root, data_format)
+    report.data_format = dataset.format
     for split in SPLITS:
-        _check_split(root, split, report)
+        _check_split(dataset, split, report)
     if not report.sequences:
-        report.problems.append((str(root), "no forecasting split found (expected e.g. "
-                                           "train/data/ or forecasting_train_v1.1.tar.gz)"))
-    used = {c for by_city in report.cities.values() for c in by_city}
-    for city in City:
-        _check_map(root / MAP_DIR, city, city.value in used, report)
+        expected = ("train/data/ or forecasting_train_v1.1.tar.gz" if dataset.format ==
+                    "argoverse1" else "train/<scenario_id>/ or train.tar")
+        report.problems.append((str(root), f"no forecasting split found (expected e.g. "
+                                           f"{expected})"))
+    if dataset.format == "argoverse1":  # city maps shared by every scene (AV2: per scenario)
+        used = {c for by_city in report.cities.values() for c in by_city}
+        for city in City:
+            _check_map(root / MAP_DIR, city, city.value in used, report)
     return report
 
 
-def main_validate(root: str) -> int:
+def main_validate(root: str, data_format: str = "auto") -> int:
     """Validate `root`, print the summary, and return the exit code (0 clean, 1 problems)."""
-    report = validate_root(root)
+    report = validate_root(root, data_format)
     print(report.format())
     return report.exit_code

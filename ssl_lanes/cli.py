@@ -42,7 +42,7 @@ def _cmd_synth(args: argparse.Namespace, params: Params) -> int:
 def _cmd_validate(args: argparse.Namespace, params: Params) -> int:
     from .pipeline.validate import main_validate
 
-    return main_validate(args.root or params.data.root)
+    return main_validate(args.root or params.data.root, params.data.format)
 
 
 def _cmd_preprocess(args: argparse.Namespace, params: Params) -> int:

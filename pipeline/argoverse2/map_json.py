@@ -11,12 +11,21 @@ turn direction and no traffic control: `has_traffic_control` is False, and `turn
 derived from geometry — an intersection lane whose centerline heading turns by at least
 `TURN_ANGLE_DEG` (first to last segment, counter-clockwise positive) is LEFT, by at most
 −`TURN_ANGLE_DEG` RIGHT, anything else NONE. Lanes are stored in ascending lane-id order.
+
+Released maps do not always list a link from both ends (the sensor-dataset logs list many
+successors whose predecessor list is empty), so the topology is mirrored: lane j is lane i's
+predecessor whenever either lane says so (j lists i as successor, or i lists j as predecessor),
+and the same for successors. Links a lane lists come first, as written, then the mirrored ones
+in ascending id. References to lanes outside the local map are kept as written (the lane graph
+drops them).
 """
 
 from __future__ import annotations
 
 import json
 import math
+from collections import defaultdict
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -151,4 +160,21 @@ def parse_log_map(data: bytes, source: str, city: Av2City) -> CityMap:
     for a, b in zip(segments, segments[1:], strict=False):
         if a.id == b.id:
             raise DataError(source, f"lane segment id {a.id} appears twice")
-    return CityMap.from_segments(city, segments, source=source)
+    return CityMap.from_segments(city, mirror_topology(segments), source=source)
+
+
+def mirror_topology(segments: list[LaneSegment]) -> list[LaneSegment]:
+    """The segments with every predecessor / successor link listed from both ends."""
+    by_id = {s.id: s for s in segments}
+    pre: defaultdict[int, set[int]] = defaultdict(set)
+    suc: defaultdict[int, set[int]] = defaultdict(set)
+    for s in segments:
+        for q in s.successors:
+            if q in by_id and s.id not in by_id[q].predecessors:
+                pre[q].add(s.id)
+        for p in s.predecessors:
+            if p in by_id and s.id not in by_id[p].successors:
+                suc[p].add(s.id)
+    return [replace(s, predecessors=s.predecessors + tuple(sorted(pre[s.id])),
+                    successors=s.successors + tuple(sorted(suc[s.id])))
+            if s.id in pre or s.id in suc else s for s in segments]

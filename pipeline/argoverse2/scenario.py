@@ -122,7 +122,8 @@ def parse_scenario(data: bytes, source: str, scenario_id: str | None = None,
     y = _column(table, "position_y", pa.float64(), source)
     bad = np.flatnonzero(~(np.abs(x) <= MAX_ABS_COORD) | ~(np.abs(y) <= MAX_ABS_COORD))
     if bad.size:
-        raise DataError(source, f"row {int(bad[0])}: position ({x[bad[0]]!r}, {y[bad[0]]!r}) "
+        raise DataError(source, f"row {int(bad[0])}: position ({float(x[bad[0]])!r}, "
+                                f"{float(y[bad[0]])!r}) "
                                 f"not finite or outside |x|, |y| <= {MAX_ABS_COORD:.0f} m")
     kind = _codes(_column(table, "object_type", pa.string(), source), _TYPE_CODES,
                   "object_type", source)
