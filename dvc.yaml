@@ -54,7 +54,6 @@ stages:
         - preprocess.row_group_size
         - preprocess.on_error
         - preprocess.pred_range
-        - preprocess.num_scales
         - preprocess.cross_dist
         - preprocess.cross_angle_deg
       outs:

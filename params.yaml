@@ -26,7 +26,6 @@ preprocess:
   workers: 0              # processes; 0 = all cores
   on_error: fail          # fail | skip (skipped sequences listed in <split>/report.json)
   pred_range: [-100.0, 100.0, -100.0, 100.0]   # x_min, x_max, y_min, y_max, scene frame, metres
-  num_scales: 6           # dilated pre/suc powers 1, 2, 4, 8, 16, 32
   cross_dist: 6.0         # node-level left/right: max centre distance, m
   cross_angle_deg: 45.0   # ... and max heading difference
 
@@ -58,7 +57,6 @@ pretext: none
 model:
   n_actor: 128
   n_map: 128
-  num_scales: 6
   num_fuse: 2
   num_mods: 6
   num_preds: 30

@@ -78,7 +78,6 @@ class PreprocessParams:
     workers: int = 0  # 0 = all cores
     on_error: OnError = "fail"  # skipped sequences are listed in the split's report
     pred_range: tuple[float, float, float, float] = (-100.0, 100.0, -100.0, 100.0)
-    num_scales: int = 6
     cross_dist: float = 6.0
     cross_angle_deg: float = 45.0
 
@@ -135,7 +134,6 @@ class ModelConfig:
 
     n_actor: int = 128
     n_map: int = 128
-    num_scales: int = 6
     num_fuse: int = 2
     num_mods: int = 6
     num_preds: int = 30

@@ -169,6 +169,18 @@ def test_export_load_round_trip_leaves_pretext_heads_behind(tmp_path: Path) -> N
     torch.save({"format": "something-else"}, tmp_path / "other.pt")
     with pytest.raises(DataError, match="not an exported"):
         load_model(tmp_path / "other.pt")
+    assert "num_scales" not in payload["model_config"]  # the shards' NUM_SCALES, not a param
+    # a file written while model.num_scales was a param (always 6) still loads; other counts
+    # and unknown keys are one error naming the file
+    for extra, error in (({"num_scales": 6}, None), ({"num_scales": 4}, "4 dilation scales"),
+                         ({"n_lanes": 3}, "unexpected model_config")):
+        old = dict(payload, model_config={**payload["model_config"], **extra})
+        torch.save(old, tmp_path / "old.pt")
+        if error is None:
+            assert inference_param_count(load_model(tmp_path / "old.pt")) == 1_842_601
+        else:
+            with pytest.raises(DataError, match=f"old.pt.*{error}"):
+                load_model(tmp_path / "old.pt")
 
 
 def test_forecast_world_frame_and_inputs(model: SSLLanesNet, scenes: list[dict],

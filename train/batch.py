@@ -24,6 +24,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ssl_lanes.pipeline.shards import NUM_SCALES
+
 
 @dataclass
 class SceneBatch:
@@ -186,8 +188,9 @@ def _per_scene(scenes: list[dict[str, np.ndarray]], key: str, dtype: type) -> np
     return np.array([s[key] for s in scenes], dtype=dtype) if _present(scenes, key) else None
 
 
-def collate(scenes: list[dict[str, np.ndarray]], num_scales: int = 6) -> SceneBatch:
-    """Concatenate per-scene arrays (keys in the module docstring) into a `SceneBatch`."""
+def collate(scenes: list[dict[str, np.ndarray]]) -> SceneBatch:
+    """Concatenate per-scene arrays (keys in the module docstring; the shards' `NUM_SCALES`
+    dilation scales) into a `SceneBatch`."""
     num_actors = np.array([s["ctrs"].shape[0] for s in scenes])
     num_nodes = np.array([s["node_ctrs"].shape[0] for s in scenes])
     actor_off, node_off = _offsets(num_actors), _offsets(num_nodes)
@@ -214,8 +217,8 @@ def collate(scenes: list[dict[str, np.ndarray]], num_scales: int = 6) -> SceneBa
         node_intersect=_cat(scenes, "intersect", np.bool_),
         node_scene=torch.from_numpy(np.repeat(scene_ids, num_nodes)),
         node_offsets=torch.from_numpy(node_off),
-        pre=[_edges(scenes, f"pre_{k}", node_off) for k in range(num_scales)],
-        suc=[_edges(scenes, f"suc_{k}", node_off) for k in range(num_scales)],
+        pre=[_edges(scenes, f"pre_{k}", node_off) for k in range(NUM_SCALES)],
+        suc=[_edges(scenes, f"suc_{k}", node_off) for k in range(NUM_SCALES)],
         left=_edges(scenes, "left", node_off),
         right=_edges(scenes, "right", node_off),
         actor_future=_cat(scenes, "future", np.float32) if has_future else None,

@@ -97,7 +97,7 @@ class EvalResult:
     figure_path: Path | None
 
 
-def _batches(data: Iterable[SceneBatch | dict], batch_size: int, num_scales: int
+def _batches(data: Iterable[SceneBatch | dict], batch_size: int
              ) -> Iterator[tuple[SceneBatch, list[dict] | None]]:
     """SceneBatches pass through; scene dicts are collated `batch_size` at a time."""
     chunk: list[dict] = []
@@ -107,10 +107,10 @@ def _batches(data: Iterable[SceneBatch | dict], batch_size: int, num_scales: int
             continue
         chunk.append(item)
         if len(chunk) == batch_size:
-            yield collate(chunk, num_scales), chunk
+            yield collate(chunk), chunk
             chunk = []
     if chunk:
-        yield collate(chunk, num_scales), chunk
+        yield collate(chunk), chunk
 
 
 def batch_scenes(batch: SceneBatch, count: int) -> list[dict]:
@@ -176,7 +176,7 @@ def evaluate(model: SSLLanesNet, data: Iterable[SceneBatch | dict], params: Eval
         writer = pq.ParquetWriter(f, forecasts_schema(cfg.num_mods, cfg.num_preds),
                                   compression="zstd", compression_level=9, use_dictionary=False)
         try:
-            for batch, scenes in _batches(data, params.batch_size, cfg.num_scales):
+            for batch, scenes in _batches(data, params.batch_size):
                 batch = batch.to("cpu")
                 if batch.actor_future is None or batch.actor_future_valid is None:
                     raise ValueError("evaluate needs scenes with futures (train/val split)")

@@ -12,6 +12,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ssl_lanes.params import ModelConfig
+from ssl_lanes.pipeline.shards import NUM_SCALES
 
 from .batch import SceneBatch
 from .layers import (
@@ -28,7 +29,8 @@ from .layers import (
 
 
 class ActorNet(nn.Module):
-    """1-D conv FPN over the 20 observed steps; (A, 3, 20) → (A, n_actor) at the last step."""
+    """1-D conv FPN over the observed steps; (A, 3, T) → (A, n_actor) at the last step (T = 20
+    on Argoverse v1, 50 on Argoverse 2)."""
 
     def __init__(self, n_actor: int) -> None:
         super().__init__()
@@ -50,8 +52,11 @@ class ActorNet(nn.Module):
             outputs.append(out)
         out = self.lateral[-1](outputs[-1])
         for i in range(len(outputs) - 2, -1, -1):
-            out = F.interpolate(out, scale_factor=2, mode="linear", align_corners=False)
-            out = out + self.lateral[i](outputs[i])
+            # ×2 linear upsampling; to the lateral's length, which is odd for some histories
+            # (50 steps: 50 → 25 → 13) and equals 2 × for Argoverse v1's 20 (same values)
+            lateral = self.lateral[i](outputs[i])
+            out = F.interpolate(out, size=lateral.shape[-1], mode="linear", align_corners=False)
+            out = out + lateral
         return self.output(out)[:, :, -1]
 
 
@@ -223,7 +228,7 @@ class SSLLanesNet(nn.Module):
         super().__init__()
         self.config = config = config or ModelConfig()
         self.actor_net = ActorNet(config.n_actor)
-        self.map_net = MapNet(config.n_map, config.num_scales, config.num_fuse)
+        self.map_net = MapNet(config.n_map, NUM_SCALES, config.num_fuse)
         self.m2a = M2A(config.n_actor, config.n_map)
         self.a2a = A2A(config.n_actor)
         self.pred_net = PredNet(config.n_actor, config.num_mods, config.num_preds)

@@ -26,6 +26,7 @@ import torch
 from ssl_lanes.errors import DataError
 from ssl_lanes.files import atomic_write
 from ssl_lanes.params import ModelConfig
+from ssl_lanes.pipeline.shards import NUM_SCALES
 
 from .batch import SceneBatch, collate, scene_to_world
 from .model import SSLLanesNet
@@ -68,7 +69,16 @@ def read_model_file(path: str | Path) -> dict:
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> SSLLanesNet:
     """An exported model file → `SSLLanesNet` in eval mode on `device`."""
     payload = read_model_file(path)
-    model = SSLLanesNet(ModelConfig(**payload["model_config"]))
+    cfg = dict(payload["model_config"])
+    # files written while `model.num_scales` was a param record it; it was always the shards'
+    if cfg.pop("num_scales", NUM_SCALES) != NUM_SCALES:
+        raise DataError(path, f"built for {payload['model_config']['num_scales']} dilation "
+                              f"scales; shards store {NUM_SCALES}")
+    try:
+        config = ModelConfig(**cfg)
+    except TypeError as exc:
+        raise DataError(path, f"unexpected model_config ({exc})") from None
+    model = SSLLanesNet(config)
     model.load_state_dict(payload["state_dict"])
     count = inference_param_count(model)
     if count != payload["param_count"]:
@@ -125,8 +135,7 @@ def forecast(model: SSLLanesNet, scenes: Sequence[dict] | SceneBatch,
 
     The model must already be on `device`; it runs in eval mode without autograd.
     """
-    batch = scenes if isinstance(scenes, SceneBatch) else collate(
-        list(scenes), num_scales=model.config.num_scales)
+    batch = scenes if isinstance(scenes, SceneBatch) else collate(list(scenes))
     if batch.seq_id is None or batch.city is None or batch.orig is None or batch.theta is None:
         raise ValueError("scenes lack seq_id / city / orig / theta: pass shard scenes")
     with eval_mode(model):

@@ -1,4 +1,4 @@
-"""Preprocessing parameters (docs/format.md): reference defaults, overridden from params.yaml."""
+"""The per-scene compute settings of preprocessing (docs/format.md), reference defaults."""
 
 from __future__ import annotations
 
@@ -7,10 +7,15 @@ from dataclasses import dataclass
 
 from ssl_lanes.errors import ConfigError
 
+from ..shards import NUM_SCALES
+
 
 @dataclass(frozen=True)
 class PreprocessConfig:
-    """Per-scene preprocessing settings.
+    """Per-scene preprocessing settings: a compute config derived from the `preprocess` params
+    section (`stage.preprocess_config`: degrees → radians) and the dataset's horizons, not a params
+    section itself. `num_scales` is the shard format's `NUM_SCALES` (other values only for tests
+    of the lane-graph code: such records do not fit a shard).
 
     `pred_range` is (x_min, x_max, y_min, y_max) in the scene frame, closed intervals.
     `cross_dist` / `cross_angle`: node-level left/right edges need a centre distance strictly below
@@ -18,7 +23,7 @@ class PreprocessConfig:
     """
 
     pred_range: tuple[float, float, float, float] = (-100.0, 100.0, -100.0, 100.0)
-    num_scales: int = 6
+    num_scales: int = NUM_SCALES
     cross_dist: float = 6.0
     cross_angle: float = math.pi / 4
     #: The dataset's horizons (the adapter's): steps observed (the scene's "now" is step

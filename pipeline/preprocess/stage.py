@@ -47,9 +47,8 @@ def preprocess_config(p: PreprocessParams, dataset: DatasetAdapter | None = None
     """The per-scene settings of `p`, with the dataset's horizons (Argoverse v1's without one)."""
     horizons = {} if dataset is None else {"obs_steps": dataset.obs_steps,
                                            "future_steps": dataset.future_steps}
-    return PreprocessConfig(pred_range=p.pred_range, num_scales=p.num_scales,
-                            cross_dist=p.cross_dist, cross_angle=math.radians(p.cross_angle_deg),
-                            **horizons)
+    return PreprocessConfig(pred_range=p.pred_range, cross_dist=p.cross_dist,
+                            cross_angle=math.radians(p.cross_angle_deg), **horizons)
 
 
 def shard_layout(dataset: DatasetAdapter) -> ShardLayout:
