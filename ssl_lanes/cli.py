@@ -120,6 +120,27 @@ def _cmd_evaluate(args: argparse.Namespace, params: Params) -> int:
     return 0
 
 
+def _cmd_table(args: argparse.Namespace, params: Params) -> int:
+    from . import tables
+
+    if args.table_command == "list":
+        print(tables.describe(tables.list_specs(args.tables)), end="")
+        return 0
+    spec = tables.find_spec(args.name, args.tables)
+    if args.table_command == "run":
+        return tables.run_table(spec, args.seeds, args.set or [], args.jobs)
+    doc = (tables.read_exp_show_file(args.from_json) if args.from_json is not None else
+           tables.dvc_exp_show(rev=args.rev))
+    text = tables.render_table(spec, doc, args.format, args.seeds)
+    if args.output:
+        from .files import atomic_write_bytes
+
+        atomic_write_bytes(args.output, text.encode())
+    else:
+        print(text, end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ssl-lanes", description=__doc__.splitlines()[0])
     parser.add_argument("--params", default="params.yaml",
@@ -171,6 +192,26 @@ def build_parser() -> argparse.ArgumentParser:
     validate = sub.add_parser("validate", help="check an Argoverse v1 dataset root")
     validate.add_argument("root", nargs="?", help="dataset root (default: params data.root)")
     validate.set_defaults(func=_cmd_validate)
+
+    table = sub.add_parser("table", help="the paper's tables (tables/*.yaml) as DVC experiments")
+    table.add_argument("--tables", default="tables", help="spec folder (default: ./tables)")
+    tsub = table.add_subparsers(dest="table_command", required=True)
+    tsub.add_parser("list", help="table names, row counts and descriptions")
+    trun = tsub.add_parser("run", help="run every row x seed as a DVC experiment")
+    tshow = tsub.add_parser("show", help="mean ± std per row, paper numbers, paired Δ")
+    for p in (trun, tshow):
+        p.add_argument("name", help="table name (tables/NAME.yaml)")
+    trun.add_argument("--seeds", type=int, default=3, help="train.seed 0..N-1 (default 3)")
+    trun.add_argument("-S", "--set", action="append", metavar="KEY=VALUE",
+                      help="param override applied to every row (repeatable)")
+    trun.add_argument("--jobs", type=int, default=1,
+                      help="experiments at a time (> 1: through the DVC queue)")
+    tshow.add_argument("--format", choices=["md", "csv"], default="md")
+    tshow.add_argument("--seeds", type=int, help="expect train.seed 0..N-1 (default: seen)")
+    tshow.add_argument("--rev", help="the experiments of this commit (default: HEAD's)")
+    tshow.add_argument("--from-json", help="a saved `dvc exp show --json` document")
+    tshow.add_argument("-o", "--output", help="write here (atomically) instead of stdout")
+    table.set_defaults(func=_cmd_table)
     return parser
 
 

@@ -302,9 +302,10 @@ def _env() -> dict[str, str]:
     return env
 
 
-def dvc_exp_show(cwd: str | Path = ".") -> Any:
-    res = subprocess.run(_dvc("exp", "show", "--json"), cwd=cwd, env=_env(), text=True,
-                         capture_output=True)
+def dvc_exp_show(cwd: str | Path = ".", rev: str | None = None) -> Any:
+    """`dvc exp show --json` of the current commit's experiments (or of commit `rev`'s)."""
+    args = ["exp", "show", "--json"] + (["--rev", rev] if rev else [])
+    res = subprocess.run(_dvc(*args), cwd=cwd, env=_env(), text=True, capture_output=True)
     if res.returncode != 0:
         tail = (res.stderr.strip().splitlines() or ["no output"])[-1]
         raise ConfigError(f"dvc exp show --json failed: {tail}")
@@ -526,7 +527,8 @@ def render_md(res: TableResult) -> str:
         n = f"{len(rr.seeds)}/{len(res.seeds)}"
         if rr.missing:
             n += f" (missing s{', s'.join(map(str, rr.missing))})"
-        line = [f"{rr.row.label}" + (" (reference)" if rr.reference is None else ""), n]
+        label = rr.row.label.replace("|", "\\|")
+        line = [label + (" (reference)" if rr.reference is None else ""), n]
         for m in spec.metrics:
             c, k = rr.cells[m], digits[m]
             s = c.summary
@@ -694,7 +696,13 @@ def _run_logged(cmd: list[str], cwd: Path, log: Path) -> int:
 
 
 def _tail(text: str, n: int = 15) -> str:
-    return "\n".join("    " + line[:200] for line in text.strip().splitlines()[-n:])
+    """The last `n` lines, a progress bar's carriage-return updates collapsed to the last one."""
+    lines = [line.rsplit("\r", 1)[-1] for line in text.strip().split("\n")]
+    return "\n".join("    " + line[:200] for line in lines[-n:])
+
+
+def _exit(rc: int) -> str:
+    return f"killed by signal {-rc}" if rc < 0 else f"exit {rc}"
 
 
 def _queue_status(cwd: Path) -> dict[str, str]:
@@ -750,7 +758,7 @@ def run_table(spec: TableSpec, seeds: int, extras: Sequence[str] = (), jobs: int
         text = (logs / f"{p.name}.log").read_text(errors="replace")
         progress.finish(p.name, time.monotonic() - t, text, rc == 0)
         if rc != 0:
-            progress.line(f"{p.name} failed (exit {rc}); last lines of "
+            progress.line(f"{p.name} failed ({_exit(rc)}); last lines of "
                           f"{logs / (p.name + '.log')}:\n{_tail(text)}")
         return rc == 0
 
