@@ -83,9 +83,9 @@ stages:
       - pipeline/shards.py
     params:
       - data.root
-      - maneuvers
+      - maneuver_labels
     outs:
-      - ${maneuvers.out}
+      - ${maneuver_labels.out}
       - results/maneuvers_report.json:  # per-split counts, confusion matrices, recall
           cache: false
     metrics:
@@ -136,7 +136,7 @@ stages:
     deps:
       - ${preprocess.out}/train
       - ${preprocess.out}/val
-      - ${maneuvers.out}
+      - ${maneuver_labels.out}
       - ${pretrain.out}/model.pt  # read only when train.init_map is pretrain
       - ssl_lanes/__init__.py
       - ssl_lanes/cli.py
@@ -188,7 +188,7 @@ stages:
     deps:
       - ${train.out}/model.pt
       - ${preprocess.out}/val
-      - ${maneuvers.out}  # val labels: by_maneuver metrics, evaluate.subset
+      - ${maneuver_labels.out}  # val labels: by_maneuver metrics, evaluate.subset
       - ssl_lanes/__init__.py
       - ssl_lanes/cli.py
       - ssl_lanes/errors.py
@@ -215,7 +215,7 @@ stages:
       - train/trainer.py
     params:
       - evaluate
-      - maneuvers.out
+      - maneuver_labels.out
     outs:
       - ${evaluate.out}/forecasts.parquet
     metrics:

@@ -29,8 +29,9 @@ preprocess:
   cross_dist: 6.0         # node-level left/right: max centre distance, m
   cross_angle_deg: 45.0   # ... and max heading difference
 
-# Constrained k-means maneuver labels (docs/labels.md#maneuvers), fitted on train endpoints only.
-maneuvers:
+# The `maneuvers` stage: constrained k-means maneuver labels (docs/labels.md#maneuvers), fitted on
+# train endpoints only. (The `maneuver` section below is the pretext task that trains on them.)
+maneuver_labels:
   out: data/maneuvers
   lateral_angle_deg: 20.0     # |atan2(y, x)| of the 3 s endpoint above this → lateral group
   stationary_radius: 0.0      # endpoints this close (m) stay longitudinal; 0 = plain 20° rule

@@ -70,9 +70,9 @@ def _cmd_maneuvers(args: argparse.Namespace, params: Params) -> int:
 
     metrics = run_maneuvers(
         shards_dir=args.shards or params.preprocess.out,
-        out_dir=args.out or params.maneuvers.out,
+        out_dir=args.out or params.maneuver_labels.out,
         dataset_root=args.root or params.data.root,
-        params=params.maneuvers,
+        params=params.maneuver_labels,
     )
     short = summary(metrics)
     if args.metrics:
@@ -101,7 +101,7 @@ def _cmd_train(args: argparse.Namespace, params: Params) -> int:
     from .train.trainer import run_training
 
     summary = run_training(params, shards_dir=params.preprocess.out,
-                           labels_dir=params.maneuvers.out, results_dir=args.results,
+                           labels_dir=params.maneuver_labels.out, results_dir=args.results,
                            max_steps=args.max_steps,
                            init_map_from=Path(params.pretrain.out) / "model.pt")
     if int(os.environ.get("RANK", "0")) == 0:
@@ -115,7 +115,7 @@ def _cmd_evaluate(args: argparse.Namespace, params: Params) -> int:
 
     model = args.model or str(Path(params.train.out) / "model.pt")
     result = run_evaluate(model, Path(params.preprocess.out) / "val", params.evaluate,
-                          device=pick_device(args.device), labels_dir=params.maneuvers.out)
+                          device=pick_device(args.device), labels_dir=params.maneuver_labels.out)
     print(f"evaluate: {json.dumps(result.metrics)}")
     return 0
 
@@ -167,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     man = sub.add_parser("maneuvers", help="constrained k-means maneuver labels for every split")
     man.add_argument("--shards", help="shard folder (default: params preprocess.out)")
-    man.add_argument("--out", help="label folder (default: params maneuvers.out)")
+    man.add_argument("--out", help="label folder (default: params maneuver_labels.out)")
     man.add_argument("--root", help="dataset root, for synthetic ground truth (default: data.root)")
     man.add_argument("--metrics", help="summary metrics JSON (agreement, timings)")
     man.add_argument("--report", help="full report JSON (counts, confusion matrices, params)")

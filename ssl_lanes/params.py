@@ -87,8 +87,11 @@ class PreprocessParams:
 
 
 @dataclass(frozen=True)
-class ManeuverParams:
-    """`ssl-lanes maneuvers` (docs/labels.md#maneuvers); mirrored by `params.yaml: maneuvers`."""
+class ManeuverLabelsParams:
+    """`maneuver_labels`: the `maneuvers` stage, `ssl-lanes maneuvers` (docs/labels.md#maneuvers).
+
+    Not the `maneuver` section, which configures the pretext task that trains on these labels.
+    """
 
     out: str = "data/maneuvers"
     lateral_angle_deg: float = 20.0  # |atan2(y, x)| of the endpoint above this → lateral group
@@ -113,23 +116,24 @@ class ManeuverParams:
 
     def __post_init__(self) -> None:
         if not 0.0 < self.lateral_angle_deg < 180.0:
-            raise ConfigError("maneuvers.lateral_angle_deg must be in (0, 180)")
+            raise ConfigError("maneuver_labels.lateral_angle_deg must be in (0, 180)")
         if self.sample_size < 3:
-            raise ConfigError("maneuvers.sample_size must be >= 3")
+            raise ConfigError("maneuver_labels.sample_size must be >= 3")
         if not 0.0 <= self.size_tolerance < 1.0:
-            raise ConfigError("maneuvers.size_tolerance must be in [0, 1)")
+            raise ConfigError("maneuver_labels.size_tolerance must be in [0, 1)")
         if self.n_init < 1 or self.max_iter < 1 or self.successor_hops < 0:
-            raise ConfigError("maneuvers.n_init, max_iter must be >= 1, successor_hops >= 0")
+            raise ConfigError("maneuver_labels.n_init, max_iter must be >= 1, successor_hops >= 0")
         if self.lane_width <= 0 or not 0 < self.heading_tolerance_deg <= 180:
-            raise ConfigError("maneuvers.lane_width must be > 0, heading_tolerance_deg in (0, 180]")
+            raise ConfigError("maneuver_labels.lane_width must be > 0, "
+                              "heading_tolerance_deg in (0, 180]")
         if self.tie_margin < 0 or self.heading_baseline < 0:
-            raise ConfigError("maneuvers.tie_margin and heading_baseline must be >= 0")
+            raise ConfigError("maneuver_labels.tie_margin and heading_baseline must be >= 0")
         if self.stationary_radius < 0 or self.figure_points < 1:
-            raise ConfigError("maneuvers.stationary_radius must be >= 0, figure_points >= 1")
+            raise ConfigError("maneuver_labels.stationary_radius must be >= 0, figure_points >= 1")
 
 
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelParams:
     """`model`: SSL-Lanes architecture (docs/method.md#model) [ref values as defaults]."""
 
     n_actor: int = 128
@@ -142,7 +146,7 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
-class LossConfig:
+class LossParams:
     """`loss`: prediction-loss constants and weights (docs/method.md#losses), ref defaults."""
 
     cls_th: float = 2.0  # max-margin only for actors whose best mode ends within this (m)
@@ -192,7 +196,8 @@ class D2IParams:
 
 @dataclass(frozen=True)
 class ManeuverTaskParams:
-    """`maneuver`: maneuver-classification pretext (labels from the maneuvers stage)."""
+    """`maneuver`: maneuver-classification pretext (labels from the maneuvers stage, whose
+    section is `maneuver_labels`)."""
 
     class_weights: Literal["none", "inverse_frequency"] = "none"
     head: HeadKind = "linear"
@@ -318,12 +323,12 @@ class Params:
     data: DataParams = field(default_factory=DataParams)
     synth: SynthParams = field(default_factory=SynthParams)
     preprocess: PreprocessParams = field(default_factory=PreprocessParams)
-    maneuvers: ManeuverParams = field(default_factory=ManeuverParams)
+    maneuver_labels: ManeuverLabelsParams = field(default_factory=ManeuverLabelsParams)
     #: none | mask | d2i | maneuver | success, or a list of tasks trained together, e.g.
     #: `dvc exp run -S 'pretext=[mask,success]'` (weighted by `train.pretext_weighting`).
     pretext: PretextName | tuple[PretextTaskName, ...] = "none"
-    model: ModelConfig = field(default_factory=ModelConfig)
-    loss: LossConfig = field(default_factory=LossConfig)
+    model: ModelParams = field(default_factory=ModelParams)
+    loss: LossParams = field(default_factory=LossParams)
     mask: MaskParams = field(default_factory=MaskParams)
     d2i: D2IParams = field(default_factory=D2IParams)
     maneuver: ManeuverTaskParams = field(default_factory=ManeuverTaskParams)

@@ -203,7 +203,8 @@ def _stage(name: str, root: Path, tmp_path: Path) -> Stage:
     labels = tmp_path / "labels"
 
     def run_maneuvers(figure: bool, seed: int) -> list[str]:
-        cfg = _params(tmp_path, f"maneuvers:\n  figure: {str(figure).lower()}\n  seed: {seed}\n")
+        cfg = _params(tmp_path, f"maneuver_labels:\n  figure: {str(figure).lower()}\n"
+                                f"  seed: {seed}\n")
         return ["--params", cfg, "maneuvers", "--shards", str(shards), "--out", str(labels),
                 "--root", str(root)]
     return Stage(name, labels, run_maneuvers(False, 1), run_maneuvers(True, 2))
@@ -304,7 +305,7 @@ def test_train_killed_at_random_moments(root: Path, tmp_path: Path) -> None:
     def args(out: Path) -> list[str]:
         cfg = tmp_path / f"{out.name}.yaml"
         cfg.write_text(yaml.safe_dump({
-            "preprocess": {"out": str(shards)}, "maneuvers": {"out": str(tmp_path / "none")},
+            "preprocess": {"out": str(shards)}, "maneuver_labels": {"out": str(tmp_path / "none")},
             "pretrain": {"out": str(tmp_path / "none")},
             "train": {"out": str(out), "steps": 12, "batch_size": 4, "checkpoint_every": 1,
                       "log_every": 1, "num_workers": 0, "threads": 1}}))

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from ssl_lanes.errors import ConfigError, DataError
-from ssl_lanes.params import EvaluateParams, ManeuverParams, PreprocessParams, TrainParams
+from ssl_lanes.params import EvaluateParams, ManeuverLabelsParams, PreprocessParams, TrainParams
 from ssl_lanes.pipeline.maneuvers.labels import read_labels
 from ssl_lanes.pipeline.maneuvers.stage import run_maneuvers
 from ssl_lanes.pipeline.preprocess.stage import preprocess_split
@@ -41,8 +41,8 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
         preprocess_split(root, split, PreprocessParams(out=str(shards), shard_size=16,
                                                        row_group_size=8), workers=1,
                          progress=False)
-    run_maneuvers(shards, base / "labels", root, params=ManeuverParams(figure=False, n_init=2),
-                  progress=False)
+    run_maneuvers(shards, base / "labels", root,
+                  params=ManeuverLabelsParams(figure=False, n_init=2), progress=False)
     return base
 
 

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from ssl_lanes.errors import DataError
-from ssl_lanes.params import EvaluateParams, ModelConfig, PreprocessParams
+from ssl_lanes.params import EvaluateParams, ModelParams, PreprocessParams
 from ssl_lanes.pipeline.preprocess.scene import to_scene
 from ssl_lanes.pipeline.preprocess.stage import preprocess_split
 from ssl_lanes.testing import random_scene
@@ -238,7 +238,7 @@ def test_model_sizes_come_from_its_config(scenes: list[dict], tmp_path: Path) ->
     """3 modes: K = 1 and 3, a (3, 30, 2) forecasts column; a horizon unlike the data's is a
     one-line error, not a shape crash."""
     torch.manual_seed(0)
-    small = SSLLanesNet(ModelConfig(num_mods=3)).eval()
+    small = SSLLanesNet(ModelParams(num_mods=3)).eval()
     result = evaluate(small, scenes, EvaluateParams(out=str(tmp_path / "m3"), batch_size=4,
                                                     figure_scenes=1))
     assert {"minFDE_1", "minFDE_3", "MR_3", "cv_minFDE_3"} <= set(result.metrics)
@@ -247,7 +247,7 @@ def test_model_sizes_come_from_its_config(scenes: list[dict], tmp_path: Path) ->
     table = pq.read_table(result.forecasts_path)
     assert table.schema.field("modes").type.list_size == 3 * 30 * 2
     assert table.schema.field("probabilities").type.list_size == 3
-    long = SSLLanesNet(ModelConfig(num_preds=60)).eval()
+    long = SSLLanesNet(ModelParams(num_preds=60)).eval()
     with pytest.raises(ValueError, match="60"):
         evaluate(long, scenes, EvaluateParams(out=str(tmp_path / "h60"), batch_size=4))
     assert not (tmp_path / "h60" / "forecasts.parquet").exists()

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from ssl_lanes.train.losses import LossConfig, focal_loss, prediction_loss
+from ssl_lanes.train.losses import LossParams, focal_loss, prediction_loss
 
 T = 4
 GT = torch.stack([torch.arange(1.0, T + 1), torch.zeros(T)], -1)  # (T, 2): x = 1 … 4
@@ -45,7 +45,7 @@ def _example() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
 
 def test_prediction_loss_by_hand() -> None:
     reg, cls, future, valid = _example()
-    out = prediction_loss(reg, cls, future, valid, LossConfig(terminal_min_last=2))
+    out = prediction_loss(reg, cls, future, valid, LossParams(terminal_min_last=2))
     # score: (0.3 + 0.1) / 2 violating pairs
     assert out["num_cls"].item() == 2
     assert out["cls"].item() == pytest.approx(0.2)
@@ -57,7 +57,7 @@ def test_prediction_loss_by_hand() -> None:
     assert out["num_terminal"].item() == 2
     assert out["terminal"].item() == pytest.approx(0.0625)
     assert out["total"].item() == pytest.approx(0.2 + 0.45 + 0.0625)
-    weighted = prediction_loss(reg, cls, future, valid, LossConfig(
+    weighted = prediction_loss(reg, cls, future, valid, LossParams(
         terminal_min_last=2, cls_weight=2.0, reg_weight=0.5, terminal_weight=3.0))
     assert weighted["total"].item() == pytest.approx(0.4 + 0.225 + 0.1875)
     # d cls / d scores: each violating pair contributes (s_j − s_best) / 2
@@ -109,8 +109,8 @@ def test_actor_seen_at_future_step_zero_only_is_left_out() -> None:
     reg, cls, future, valid = _example()
     reg[2] = _offset(0, 3.0).expand(3, T, 2)  # 3 m off: smooth-L1 2.5 at its one valid step
     valid[2, 0] = True
-    base = prediction_loss(reg, cls, future, valid, LossConfig(terminal_min_last=2))
+    base = prediction_loss(reg, cls, future, valid, LossParams(terminal_min_last=2))
     assert base["num_reg"].item() == 10 and base["reg"].item() == pytest.approx(4.5 / 10)
-    kept = prediction_loss(reg, cls, future, valid, LossConfig(terminal_min_last=2,
+    kept = prediction_loss(reg, cls, future, valid, LossParams(terminal_min_last=2,
                                                                min_last_step=0))
     assert kept["num_reg"].item() == 11 and kept["reg"].item() == pytest.approx(7.0 / 11)

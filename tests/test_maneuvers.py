@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from ssl_lanes.errors import ConfigError, DataError
-from ssl_lanes.params import ManeuverParams, PreprocessParams
+from ssl_lanes.params import ManeuverLabelsParams, PreprocessParams
 from ssl_lanes.pipeline.maneuvers.fit import (
     ManeuverModel,
     endpoint_groups,
@@ -71,7 +71,7 @@ def test_fit_names_clusters_by_x_and_by_sign_of_y() -> None:
     lon = _blobs(rng, [(40.0, 0.0), (5.0, 0.0), (20.0, 0.0)], [50, 50, 50])
     lat = _blobs(rng, [(8.0, -9.0), (8.0, 9.0)], [40, 40])
     e = rng.permutation(np.concatenate([lon, lat]))
-    model = fit_endpoints(e, ManeuverParams(n_init=3))
+    model = fit_endpoints(e, ManeuverLabelsParams(n_init=3))
     np.testing.assert_allclose(model.longitudinal, [[5, 0], [20, 0], [40, 0]], atol=0.3)
     np.testing.assert_allclose(model.lateral, [[8, 9], [8, -9]], atol=0.3)
     rep = model.report["groups"]
@@ -95,7 +95,7 @@ def test_fit_clusters_have_equal_sizes_on_a_continuous_distribution() -> None:
     lon = np.stack([x + 3.0, rng.normal(0, 0.3, n_lon)], axis=1)
     lat = np.stack([rng.uniform(2, 15, 300), rng.choice([-1, 1], 300) * rng.uniform(5, 15, 300)],
                    axis=1)
-    p = ManeuverParams(n_init=2, size_tolerance=0.01, lateral_equal_size=False)
+    p = ManeuverLabelsParams(n_init=2, size_tolerance=0.01, lateral_equal_size=False)
     model = fit_endpoints(np.concatenate([lon, lat]), p)
     g = model.report["groups"]["longitudinal"]
     assert g["endpoints"] == g["sample_size"] == n_lon
@@ -114,7 +114,7 @@ def test_fit_samples_large_groups_deterministically() -> None:
     rng = np.random.default_rng(3)
     e = np.concatenate([np.stack([rng.uniform(5, 60, 900), rng.normal(0, 0.5, 900)], axis=1),
                         _blobs(rng, [(5.0, 8.0), (5.0, -8.0)], [30, 30])])
-    p = ManeuverParams(sample_size=300, n_init=2, seed=7)
+    p = ManeuverLabelsParams(sample_size=300, n_init=2, seed=7)
     a, b = fit_endpoints(e, p), fit_endpoints(e, p)
     rep = a.report["groups"]["longitudinal"]
     assert rep["endpoints"] == 900 and rep["sample_size"] == 300
@@ -123,23 +123,23 @@ def test_fit_samples_large_groups_deterministically() -> None:
     assert a.report["groups"]["lateral"]["sample_size"] == 60
     assert a.report == b.report
     np.testing.assert_array_equal(a.longitudinal, b.longitudinal)
-    c = fit_endpoints(e, ManeuverParams(sample_size=300, n_init=2, seed=8))
+    c = fit_endpoints(e, ManeuverLabelsParams(sample_size=300, n_init=2, seed=8))
     assert not np.array_equal(a.longitudinal, c.longitudinal)  # the seed matters
 
 
 def test_fit_needs_enough_endpoints_per_group() -> None:
     e = np.array([[10.0, 0.0], [20.0, 0.0], [30.0, 0.0], [5.0, 5.0]])  # one lateral endpoint
     with pytest.raises(DataError, match="lateral"):
-        fit_endpoints(e, ManeuverParams())
+        fit_endpoints(e, ManeuverLabelsParams())
 
 
 def test_params_are_validated() -> None:
     with pytest.raises(ConfigError):
-        ManeuverParams(lateral_angle_deg=0.0)
+        ManeuverLabelsParams(lateral_angle_deg=0.0)
     with pytest.raises(ConfigError):
-        ManeuverParams(size_tolerance=1.0)
+        ManeuverLabelsParams(size_tolerance=1.0)
     with pytest.raises(ConfigError):
-        ManeuverParams(lane_width=-1.0)
+        ManeuverLabelsParams(lane_width=-1.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -252,7 +252,7 @@ def _scene(lanes: list[list[tuple[float, float]]], suc=(), left=(), right=(),
             "suc_pairs": pairs(suc), "left_pairs": pairs(left), "right_pairs": pairs(right)}
 
 
-P = ManeuverParams()
+P = ManeuverLabelsParams()
 EAST = np.array([1.0, 0.0])
 # lane 0 along y = 0, lane 1 its left neighbour along y = 3.7, both x ∈ [-20, 60]
 TWO = _scene([[(-20, 0), (60, 0)], [(-20, 3.7), (60, 3.7)]], left=[(0, 1)], right=[(1, 0)])
@@ -306,7 +306,7 @@ def test_lane_change_through_the_successor_chain() -> None:
     no_suc = _scene(lanes, left=[(2, 1)])
     assert not lane_change_rule(no_suc, np.array([40.0, 3.6]), EAST, P)
     assert not lane_change_rule(chain, np.array([40.0, 3.6]), EAST,
-                                ManeuverParams(successor_hops=0))
+                                ManeuverLabelsParams(successor_hops=0))
 
 
 def test_a_fork_is_not_a_lane_change() -> None:
@@ -316,8 +316,8 @@ def test_a_fork_is_not_a_lane_change() -> None:
     fork = _scene(lanes, suc=[(2, 1)], left=[(0, 1)])
     end = np.array([40.0, 3.6])
     assert not lane_change_rule(fork, end, EAST, P)
-    assert lane_change_rule(fork, end, EAST, ManeuverParams(tie_margin=0.0))
-    assert lane_change_rule(fork, end, EAST, ManeuverParams(tie_margin=0.3))
+    assert lane_change_rule(fork, end, EAST, ManeuverLabelsParams(tie_margin=0.0))
+    assert lane_change_rule(fork, end, EAST, ManeuverLabelsParams(tie_margin=0.3))
 
 
 def _point_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
@@ -397,7 +397,7 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 def run(tiny: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     root, shards = tiny
     out = tmp_path_factory.mktemp("mnv_out")
-    metrics = run_maneuvers(shards, out, root, ManeuverParams(n_init=4), progress=False)
+    metrics = run_maneuvers(shards, out, root, ManeuverLabelsParams(n_init=4), progress=False)
     return out, metrics
 
 
@@ -436,7 +436,7 @@ def test_truth_column_is_the_generators_ground_truth(tiny: tuple[Path, Path],
                 if r["split"] == split}
         assert t["truth"] == [want.get(s, -1) for s in t["seq_id"]]
         assert split == "test" or min(t["truth"]) >= 0
-    bare = run_maneuvers(tiny[1], out.parent / "no_truth", None, ManeuverParams(n_init=4),
+    bare = run_maneuvers(tiny[1], out.parent / "no_truth", None, ManeuverLabelsParams(n_init=4),
                          progress=False)
     assert "agreement" not in bare["splits"]["val"]
     assert set(read_labels(out.parent / "no_truth", "val").column("truth").to_pylist()) == {-1}
@@ -445,7 +445,7 @@ def test_truth_column_is_the_generators_ground_truth(tiny: tuple[Path, Path],
 def test_stage_fit_matches_fit_maneuvers(tiny: tuple[Path, Path], run: tuple[Path, dict]) -> None:
     _, shards = tiny
     out, _ = run
-    model = fit_maneuvers(shards / "train", ManeuverParams(n_init=4))
+    model = fit_maneuvers(shards / "train", ManeuverLabelsParams(n_init=4))
     saved = load_model(out)
     np.testing.assert_array_equal(model.longitudinal, saved.longitudinal)
     np.testing.assert_array_equal(model.lateral, saved.lateral)
@@ -486,7 +486,7 @@ def test_stage_outputs_are_byte_identical(tiny: tuple[Path, Path], run: tuple[Pa
                                           tmp_path: Path) -> None:
     root, shards = tiny
     out, _ = run
-    run_maneuvers(shards, tmp_path, root, ManeuverParams(n_init=4), progress=False)
+    run_maneuvers(shards, tmp_path, root, ManeuverLabelsParams(n_init=4), progress=False)
     for name in OUTS:
         assert (out / name).read_bytes() == (tmp_path / name).read_bytes(), name
     assert not list(tmp_path.glob(".*tmp*"))

@@ -29,6 +29,8 @@ def test_missing_file_gives_defaults(tmp_path: Path) -> None:
     [
         ("synth:\n  seeed: 3\n", "unknown key(s) seeed"),
         ("nonsense: 1\n", "unknown key(s) nonsense"),
+        # the stage's section is maneuver_labels, not one letter from the task's `maneuver`
+        ("maneuvers:\n  seed: 1\n", "unknown key(s) maneuvers"),
         ("synth:\n  seed: three\n", "seed: expected int"),
         ("synth:\n  train: 1.5\n", "train: expected int | NoneType"),
         ("synth: [1, 2]\n", "expected a mapping"),

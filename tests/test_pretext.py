@@ -525,10 +525,10 @@ def test_pretext_list_from_params_yaml(tmp_path) -> None:
 
 
 def test_a_horizon_unlike_the_shards_is_a_config_error() -> None:
-    from ssl_lanes.params import ModelConfig
+    from ssl_lanes.params import ModelParams
     from ssl_lanes.train.trainer import train_step_losses
 
-    params = Params(model=ModelConfig(num_preds=60))
+    params = Params(model=ModelParams(num_preds=60))
     net = SSLLanesNet(params.model).double()
     with pytest.raises(ConfigError, match="num_preds is 60 but the shards hold 30"):
         train_step_losses(net, None, _toy_batch().to("cpu", torch.float64), params,

@@ -10,7 +10,7 @@ import torch
 from ssl_lanes.errors import ConfigError, DataError
 from ssl_lanes.params import (
     MaskParams,
-    ModelConfig,
+    ModelParams,
     Params,
     PreprocessParams,
     PretrainParams,
@@ -61,7 +61,7 @@ def test_init_map_encoder_refuses_placeholders_and_misfits(tmp_path: Path) -> No
     _trained(tmp_path / "zero.pt", seed=1, steps=0)
     with pytest.raises(ConfigError, match="pretrain.steps"):
         init_map_encoder(SSLLanesNet(), tmp_path / "zero.pt")
-    export_model(SSLLanesNet(ModelConfig(n_map=64)), tmp_path / "small.pt", trained_steps=3)
+    export_model(SSLLanesNet(ModelParams(n_map=64)), tmp_path / "small.pt", trained_steps=3)
     with pytest.raises(DataError, match="does not fit"):
         init_map_encoder(SSLLanesNet(), tmp_path / "small.pt")
     with pytest.raises(ConfigError):

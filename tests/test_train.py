@@ -79,7 +79,7 @@ def test_changed_config_does_not_resume(shards: Path, tmp_path: Path) -> None:
 
 
 def _cli_params(path: Path, shards: Path, out: Path, **train: object) -> Path:
-    p = {"preprocess": {"out": str(shards)}, "maneuvers": {"out": str(out / "none")},
+    p = {"preprocess": {"out": str(shards)}, "maneuver_labels": {"out": str(out / "none")},
          "pretext": "none",
          "train": {"out": str(out), "batch_size": 4, "log_every": 1, "num_workers": 0,
                    "threads": 1, **train}}

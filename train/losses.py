@@ -6,11 +6,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ssl_lanes.params import LossConfig
+from ssl_lanes.params import LossParams
 
 
 def prediction_loss(reg: Tensor, cls: Tensor, future: Tensor, future_valid: Tensor,
-                    config: LossConfig | None = None) -> dict[str, Tensor]:
+                    config: LossParams | None = None) -> dict[str, Tensor]:
     """Max-margin score loss + smooth-L1 regression of the best mode + terminal smooth-L1.
 
     reg (A, M, T, 2), cls (A, M), future (A, T, 2), future_valid (A, T) bool; actors whose last
@@ -20,7 +20,7 @@ def prediction_loss(reg: Tensor, cls: Tensor, future: Tensor, future_valid: Tens
     normalisers `num_cls` (violating pairs), `num_reg` (valid steps), `num_terminal` (actors).
     Smooth-L1 (β = 1) is summed over x and y.
     """
-    cfg = config or LossConfig()
+    cfg = config or LossParams()
     steps = torch.arange(future.shape[1], device=future.device)
     last = torch.where(future_valid, steps, -1).amax(1)
     keep = last >= max(cfg.min_last_step, 0)

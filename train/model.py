@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ssl_lanes.params import ModelConfig
+from ssl_lanes.params import ModelParams
 from ssl_lanes.pipeline.shards import NUM_SCALES
 
 from .batch import SceneBatch
@@ -220,9 +220,9 @@ class PredNet(nn.Module):
 class SSLLanesNet(nn.Module):
     """The baseline forecaster; `pretext_heads` holds the (jointly trained) pretext decoders."""
 
-    def __init__(self, config: ModelConfig | None = None) -> None:
+    def __init__(self, config: ModelParams | None = None) -> None:
         super().__init__()
-        self.config = config = config or ModelConfig()
+        self.config = config = config or ModelParams()
         self.actor_net = ActorNet(config.n_actor)
         self.map_net = MapNet(config.n_map, NUM_SCALES, config.num_fuse)
         self.m2a = M2A(config.n_actor, config.n_map)

@@ -7,7 +7,7 @@
     fc = forecast(model, list(islice(iter_scenes("data/shards/val"), 32)))  # fc.modes_world ...
 
 An exported model file is `torch.save` of {"format": "ssl-lanes-model", "version": 1,
-"model_config": asdict(ModelConfig), "state_dict": inference_state_dict(), "param_count": n,
+"model_config": asdict(ModelParams), "state_dict": inference_state_dict(), "param_count": n,
 "trained_steps": optimiser steps behind it (None when unknown)}: the forecaster only, without
 pretext heads, loadable with `weights_only=True`.
 """
@@ -25,7 +25,7 @@ import torch
 
 from ssl_lanes.errors import DataError
 from ssl_lanes.files import atomic_write
-from ssl_lanes.params import ModelConfig
+from ssl_lanes.params import ModelParams
 from ssl_lanes.pipeline.shards import NUM_SCALES
 
 from .batch import SceneBatch, collate, scene_to_world
@@ -75,7 +75,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> SSLLanes
         raise DataError(path, f"built for {payload['model_config']['num_scales']} dilation "
                               f"scales; shards store {NUM_SCALES}")
     try:
-        config = ModelConfig(**cfg)
+        config = ModelParams(**cfg)
     except TypeError as exc:
         raise DataError(path, f"unexpected model_config ({exc})") from None
     model = SSLLanesNet(config)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ssl_lanes.errors import DataError
-from ssl_lanes.params import ManeuverParams
+from ssl_lanes.params import ManeuverLabelsParams
 
 from ..types import Maneuver
 from .labels import (
@@ -127,7 +127,7 @@ def size_limits(n: int, k: int, tolerance: float) -> tuple[int, int]:
     return max(1, min(size_min, n // k)), max(size_max, -(-n // k))
 
 
-def _fit_group(points: np.ndarray, k: int, equal_size: bool, params: ManeuverParams,
+def _fit_group(points: np.ndarray, k: int, equal_size: bool, params: ManeuverLabelsParams,
                group: int) -> tuple[np.ndarray, np.ndarray, dict]:
     """Fit one group; returns (centres, labels of the sample, report). Centres in fit order."""
     from k_means_constrained import KMeansConstrained
@@ -148,7 +148,7 @@ def _fit_group(points: np.ndarray, k: int, equal_size: bool, params: ManeuverPar
     return np.asarray(km.cluster_centers_, dtype=np.float64), np.asarray(km.labels_), report
 
 
-def fit_endpoints(endpoints: np.ndarray, params: ManeuverParams,
+def fit_endpoints(endpoints: np.ndarray, params: ManeuverLabelsParams,
                   where: str | Path = "train") -> ManeuverModel:
     """Fit the model on train endpoints (n, 2) (rows with NaN are ignored)."""
     start = time.perf_counter()

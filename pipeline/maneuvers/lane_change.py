@@ -18,7 +18,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from ssl_lanes.params import ManeuverParams
+from ssl_lanes.params import ManeuverLabelsParams
 
 
 def lane_distances(points: np.ndarray, headings: np.ndarray, node_ctrs: np.ndarray,
@@ -86,7 +86,7 @@ def _num_lanes(scene: Mapping[str, np.ndarray]) -> int:
 
 
 def lane_change_rule(scene: Mapping[str, np.ndarray], end: np.ndarray, end_heading: np.ndarray,
-                     params: ManeuverParams) -> bool:
+                     params: ManeuverLabelsParams) -> bool:
     """Lane change (docs/labels.md#lane-change) of one scene (keys = shard column names: node_ctrs,
     node_feats, lane_idcs, turn, suc_pairs, left_pairs, right_pairs, optionally lane_ids).
 

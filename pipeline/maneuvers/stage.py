@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from ssl_lanes.errors import DataError
 from ssl_lanes.files import atomic_folder, atomic_write, atomic_write_json
-from ssl_lanes.params import ManeuverParams
+from ssl_lanes.params import ManeuverLabelsParams
 
 from ..constants import SPLITS
 from ..shards import ShardRows, iter_shard, shard_paths
@@ -109,7 +109,7 @@ def _split_folder(shards_dir: Path, split: str) -> list[Path]:
     return paths
 
 
-def scan_split(folder: str | Path, params: ManeuverParams, split: str = "",
+def scan_split(folder: str | Path, params: ManeuverLabelsParams, split: str = "",
                progress: bool = False) -> SplitScan:
     """Endpoints and lane-change flags of every scene of one split folder."""
     folder = Path(folder)
@@ -144,7 +144,7 @@ def scan_split(folder: str | Path, params: ManeuverParams, split: str = "",
     )
 
 
-def fit_maneuvers(train_shard_dir: str | Path, params: ManeuverParams,
+def fit_maneuvers(train_shard_dir: str | Path, params: ManeuverLabelsParams,
                   progress: bool = False) -> ManeuverModel:
     """Fit the model on the train split folder (`<shards>/train`)."""
     scan = scan_split(train_shard_dir, params, "train", progress)
@@ -232,7 +232,7 @@ def _counts(labels: np.ndarray) -> dict[str, int]:
 
 
 def _figure(path: Path, scan: SplitScan, labels: np.ndarray, model: ManeuverModel,
-            params: ManeuverParams, confusion: dict | None) -> None:
+            params: ManeuverLabelsParams, confusion: dict | None) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -289,10 +289,10 @@ def _figure(path: Path, scan: SplitScan, labels: np.ndarray, model: ManeuverMode
 
 def run_maneuvers(shards_dir: str | Path, out_dir: str | Path,
                   dataset_root: str | Path | None = None,
-                  params: ManeuverParams | None = None, splits: Iterable[str] = SPLITS,
+                  params: ManeuverLabelsParams | None = None, splits: Iterable[str] = SPLITS,
                   progress: bool = True) -> dict:
     """Fit on `shards_dir/train`, label every split, write `out_dir`; return the metrics."""
-    params = params or ManeuverParams()
+    params = params or ManeuverLabelsParams()
     start = time.perf_counter()
     shards_dir, out = Path(shards_dir), Path(out_dir)
     splits = list(dict.fromkeys(["train", *splits]))

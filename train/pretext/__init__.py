@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ssl_lanes.params import ModelConfig, Params, PretextTaskName
+from ssl_lanes.params import ModelParams, Params, PretextTaskName
 
 from .base import PretextTask, attach_pretext
 from .combined import CombinedPretext, UncertaintyWeighting
@@ -23,7 +23,7 @@ TASKS: dict[PretextTaskName, type[PretextTask]] = {
 }
 
 
-def build_pretext(name: str | tuple[str, ...], params: Params, model_config: ModelConfig,
+def build_pretext(name: str | tuple[str, ...], params: Params, model_config: ModelParams,
                   class_counts: np.ndarray | None = None) -> PretextTask | None:
     """The task `name` configured from `params` ("none" or () → None; several names → one
     `CombinedPretext`); `class_counts` (per maneuver class, train split) is needed by maneuver

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ssl_lanes.params import HeadKind, ModelConfig, Params
+from ssl_lanes.params import HeadKind, ModelParams, Params
 
 from ..batch import SceneBatch
 from ..layers import LinearRes
@@ -30,7 +30,7 @@ class PretextTask(nn.Module, ABC):
 
     @classmethod
     @abstractmethod
-    def from_params(cls, params: Params, model_config: ModelConfig,
+    def from_params(cls, params: Params, model_config: ModelParams,
                     class_counts: np.ndarray | None = None) -> PretextTask:
         """Build the task from its `params` section."""
 

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ssl_lanes.params import ModelConfig, Params
+from ssl_lanes.params import ModelParams, Params
 
 from ..batch import SceneBatch
 from .base import PretextTask, upcast
@@ -32,7 +32,7 @@ class CombinedPretext(PretextTask):
         self.name = "+".join(t.name for t in tasks)
 
     @classmethod
-    def from_params(cls, params: Params, model_config: ModelConfig,
+    def from_params(cls, params: Params, model_config: ModelParams,
                     class_counts: np.ndarray | None = None) -> CombinedPretext:
         from . import TASKS
 

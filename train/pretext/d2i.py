@@ -7,7 +7,7 @@ import numpy as np
 import torch.nn.functional as F
 from torch import Tensor
 
-from ssl_lanes.params import D2ILoss, HeadKind, ModelConfig, Params
+from ssl_lanes.params import D2ILoss, HeadKind, ModelParams, Params
 
 from ..batch import SceneBatch
 from .base import PretextTask, decoder, masked_mean, upcast
@@ -40,7 +40,7 @@ class DistanceToIntersection(PretextTask):
         self.head = decoder(n_map, 1 if loss == "regression" else max_hops, head)
 
     @classmethod
-    def from_params(cls, params: Params, model_config: ModelConfig,
+    def from_params(cls, params: Params, model_config: ModelParams,
                     class_counts: np.ndarray | None = None) -> DistanceToIntersection:
         p = params.d2i
         return cls(model_config.n_map, p.loss, p.max_hops, p.head)

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ssl_lanes.params import HeadKind, ModelConfig, Params
+from ssl_lanes.params import HeadKind, ModelParams, Params
 from ssl_lanes.pipeline.types import Maneuver
 
 from ..batch import SceneBatch
@@ -40,7 +40,7 @@ class ManeuverClassification(PretextTask):
         self.register_buffer("class_weight", class_weight, persistent=False)
 
     @classmethod
-    def from_params(cls, params: Params, model_config: ModelConfig,
+    def from_params(cls, params: Params, model_config: ModelParams,
                     class_counts: np.ndarray | None = None) -> ManeuverClassification:
         weight = None
         if params.maneuver.class_weights == "inverse_frequency":

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ssl_lanes.params import CentreUnits, HeadKind, MaskMode, ModelConfig, Params
+from ssl_lanes.params import CentreUnits, HeadKind, MaskMode, ModelParams, Params
 
 from ..batch import SceneBatch
 from .base import PretextTask, decoder, masked_mean, upcast
@@ -62,7 +62,7 @@ class LaneMasking(PretextTask):
         self.ctr = decoder(n_map, 2, head)
 
     @classmethod
-    def from_params(cls, params: Params, model_config: ModelConfig,
+    def from_params(cls, params: Params, model_config: ModelParams,
                     class_counts: np.ndarray | None = None) -> LaneMasking:
         p = params.mask
         return cls(model_config.n_map, p.ratio, p.mode, p.seg_weight, p.ctr_weight, p.ctr_units,

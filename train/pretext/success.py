@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ssl_lanes.params import HeadKind, ModelConfig, Params, SuccessPositives
+from ssl_lanes.params import HeadKind, ModelParams, Params, SuccessPositives
 
 from ..batch import SceneBatch
 from ..layers import Att, Linear, pair_index
@@ -59,7 +59,7 @@ class SuccessClassification(PretextTask):
         self.head = decoder(n_map, 1, head)
 
     @classmethod
-    def from_params(cls, params: Params, model_config: ModelConfig,
+    def from_params(cls, params: Params, model_config: ModelParams,
                     class_counts: np.ndarray | None = None) -> SuccessClassification:
         p = params.success
         return cls(model_config.n_map, model_config.n_actor, p.radius, p.epsilon, p.att_dist,
