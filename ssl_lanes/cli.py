@@ -141,6 +141,17 @@ def _cmd_table(args: argparse.Namespace, params: Params) -> int:
     return 0
 
 
+def _cmd_submit(args: argparse.Namespace, params: Params) -> int:
+    from .train.submission import run_submission
+    from .train.trainer import pick_device
+
+    model = args.model or str(Path(params.train.out) / "model.pt")
+    shards = Path(params.preprocess.out) / args.split
+    path = run_submission(model, shards, args.out, args.batch_size, pick_device(args.device))
+    print(f"submit: {path} ({shards})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ssl-lanes", description=__doc__.splitlines()[0])
     parser.add_argument("--params", default="params.yaml",
@@ -189,7 +200,16 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--device", default="auto", choices=typing.get_args(Device))
     ev.set_defaults(func=_cmd_evaluate)
 
-    validate = sub.add_parser("validate", help="check an Argoverse v1 dataset root")
+    sm = sub.add_parser("submit", help="Argoverse 2 submission parquet of a split's forecasts")
+    sm.add_argument("--model", help="exported model (default: <train.out>/model.pt)")
+    sm.add_argument("--split", default="test", choices=["train", "val", "test"],
+                    help="shard split to forecast (default: test)")
+    sm.add_argument("--out", default="results/submission.parquet", help="submission file")
+    sm.add_argument("--batch-size", type=int, default=32)
+    sm.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    sm.set_defaults(func=_cmd_submit)
+
+    validate = sub.add_parser("validate", help="check a dataset root (Argoverse v1 or 2)")
     validate.add_argument("root", nargs="?", help="dataset root (default: params data.root)")
     validate.set_defaults(func=_cmd_validate)
 

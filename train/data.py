@@ -72,6 +72,7 @@ from ssl_lanes.params import (
 from ssl_lanes.pipeline.shards import (
     NUM_SCALES,
     SCALAR_FIELDS,
+    ShardLayout,
     ShardRows,
     check_schema,
     read_row_group,
@@ -322,6 +323,15 @@ class ShardDataset(IterableDataset):
             except (OSError, pa.ArrowInvalid) as exc:
                 raise DataError(path, f"not a readable Parquet shard ({exc})") from None
             check_schema(path, pf)
+            layout = ShardLayout.of_schema(pf.schema_arrow)
+            if path == self.paths[0]:
+                #: The split's horizons and optional columns (the same in every shard).
+                self.layout = layout
+            elif (layout.obs_steps, layout.future_steps) != (self.layout.obs_steps,
+                                                             self.layout.future_steps):
+                raise DataError(path, f"{layout.obs_steps} observed / {layout.future_steps} "
+                                      f"future steps, but {self.paths[0].name} has "
+                                      f"{self.layout.obs_steps} / {self.layout.future_steps}")
             table = pf.read(columns=columns)
             ids.append(table.column("seq_id").to_numpy())
             if sel.needs_city:

@@ -29,7 +29,8 @@ from .layers import (
 
 
 class ActorNet(nn.Module):
-    """1-D conv FPN over the 20 observed steps; (A, 3, 20) → (A, n_actor) at the last step."""
+    """1-D conv FPN over the observed steps; (A, 3, T) → (A, n_actor) at the last step (T = 20
+    on Argoverse v1, 50 on Argoverse 2)."""
 
     def __init__(self, n_actor: int) -> None:
         super().__init__()
@@ -51,8 +52,11 @@ class ActorNet(nn.Module):
             outputs.append(out)
         out = self.lateral[-1](outputs[-1])
         for i in range(len(outputs) - 2, -1, -1):
-            out = F.interpolate(out, scale_factor=2, mode="linear", align_corners=False)
-            out = out + self.lateral[i](outputs[i])
+            # ×2 linear upsampling; to the lateral's length, which is odd for some histories
+            # (50 steps: 50 → 25 → 13) and equals 2 × for Argoverse v1's 20 (same values)
+            lateral = self.lateral[i](outputs[i])
+            out = F.interpolate(out, size=lateral.shape[-1], mode="linear", align_corners=False)
+            out = out + lateral
         return self.output(out)[:, :, -1]
 
 

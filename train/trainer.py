@@ -332,6 +332,11 @@ def _setup(params: Params, shards_dir: Path, labels_dir: str | Path | None,
     label_table = read_labels(labels, "train") if labels is not None else None
     dataset = ShardDataset.for_training(shards_dir / "train", t, labels=label_table,
                                         rank=ddp.rank, world_size=ddp.world)
+    if dataset.layout.future_steps != params.model.num_preds:
+        raise ConfigError(f"model.num_preds is {params.model.num_preds} but the shards in "
+                          f"{shards_dir / 'train'} hold {dataset.layout.future_steps} future steps "
+                          f"({dataset.layout.obs_steps} observed): set model.num_preds to "
+                          f"{dataset.layout.future_steps}")
     per_epoch = dataset.num_batches(t.batch_size, t.num_workers)
     if per_epoch == 0:
         raise DataError(shards_dir / "train", "no training scenes (check train.fraction)")
