@@ -21,6 +21,7 @@ from ssl_lanes.pipeline.argoverse2.map_json import parse_log_map
 from ssl_lanes.pipeline.argoverse2.scenario import parse_scenario, scenario_seq_id
 from ssl_lanes.pipeline.datasets import detect_format, open_dataset
 from ssl_lanes.pipeline.preprocess import PreprocessConfig, build_lane_graph
+from ssl_lanes.pipeline.shards import V1_LAYOUT, ShardLayout, iter_scenes, shard_layout
 from ssl_lanes.pipeline.types import (
     Av2City,
     Av2ObjectType,
@@ -334,3 +335,41 @@ def test_on_error_skip_lists_the_bad_scenario(tmp_path: Path) -> None:
     assert report["skipped"] == [{"source": "scenario_1b2c.parquet",
                                   "reason": report["skipped"][0]["reason"]}]
     assert "not a readable Parquet file" in report["skipped"][0]["reason"]
+
+
+def test_av2_shards_carry_horizons_and_track_attributes(tmp_path: Path) -> None:
+    """Shards of the real scenario: 50/60-step items, per-actor AV2 type and category, the
+    scenario id; identical bytes for 1 and 2 worker processes; v1 shards carry no layout keys."""
+    root = make_root(tmp_path / "r", ("val", "test"))
+    outs = []
+    for workers in (1, 2):
+        out = tmp_path / f"shards{workers}"
+        for split in ("val", "test"):
+            assert main(["preprocess", "--root", str(root), "--split", split, "--workers",
+                         str(workers), "--out", str(out)]) == 0
+        outs.append(out)
+    for split in ("val", "test"):
+        a, b = ((o / split / "part-00000.parquet").read_bytes() for o in outs)
+        assert a == b
+    layout = shard_layout(outs[0] / "val" / "part-00000.parquet")
+    assert layout == ShardLayout(50, 60, ("scenario_id",), ("object_classes", "categories"))
+    seq = parse_scenario(SCENARIO.read_bytes(), str(SCENARIO), SCENARIO_ID)
+    scene = next(iter_scenes(outs[0] / "val"))
+    kept = [seq.track_ids.index(t) for t in scene["track_ids"]]
+    assert kept[0] == 0 and scene["scenario_id"] == SCENARIO_ID
+    assert scene["feats"].shape == (len(kept), 50, 3)
+    assert scene["future"].shape == (len(kept), 60, 2)
+    assert scene["future_valid"].shape == (len(kept), 60)
+    assert scene["categories"].tolist() == seq.track_attrs["categories"][kept].tolist()
+    assert scene["object_classes"].tolist() == seq.track_attrs["object_classes"][kept].tolist()
+    assert scene["object_types"][0] == ObjectType.AGENT
+    # the scene frame: the focal track at step 49 is the origin, moving along +x
+    pos, valid = seq.dense()
+    np.testing.assert_allclose(scene["orig"], pos[0, 49])
+    assert scene["ctrs"][0].tolist() == [0.0, 0.0] and scene["feats"][0, -1, 0] > 0
+    test_scene = next(iter_scenes(outs[0] / "test"))
+    assert "future" not in test_scene and test_scene["feats"].shape[1:] == (50, 3)
+    assert np.array_equal(test_scene["feats"], scene["feats"])  # same history as val
+    v1 = pq.ParquetFile(outs[0] / "val" / "part-00000.parquet").schema_arrow.metadata
+    assert v1[b"ssl_lanes.obs_steps"] == b"50"
+    assert V1_LAYOUT.schema().metadata == {b"ssl_lanes.shard_schema_version": b"1"}

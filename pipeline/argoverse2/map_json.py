@@ -32,8 +32,9 @@ import numpy as np
 
 from ssl_lanes.errors import DataError
 
-from ..constants import MAX_ABS_COORD
-from ..types import Av2City, CityMap, LaneSegment, TurnDirection
+from ..arrays import concat_ranges, exclusive_cumsum
+from ..constants import HALLUC_HALF_WIDTH, MAX_ABS_COORD
+from ..types import Av2City, CityMap, LaneSegment, TurnDirection, halluc_bbox
 
 #: Points of an av2 centerline (`av2.geometry.interpolate.NUM_CENTERLINE_INTERP_PTS`): 9 segment
 #: nodes per lane, as a typical Argoverse v1 lane.
@@ -48,31 +49,75 @@ def interp_arc(t: int, points: np.ndarray) -> np.ndarray:
     """`t` points equally spaced in chord length along a polyline (n ≥ 2 distinct points), the
     algorithm of av2's `interp_arc`; consecutive duplicate points are dropped first (av2 divides
     by their zero length)."""
-    points = np.asarray(points, dtype=np.float64)
-    step = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    if (step == 0).any():
-        points = points[np.r_[True, step > 0]]
-        step = step[step > 0]
-    n = points.shape[0]
+    flat, n = _dedupe(np.asarray(points, dtype=np.float64), np.array([len(points)]))
+    return interp_arcs(t, flat, n)[0]
+
+
+def _dedupe(flat: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenated polylines (lengths `n`) without consecutive duplicate points."""
+    keep = np.ones(len(flat), dtype=bool)
+    keep[1:] = np.linalg.norm(np.diff(flat, axis=0), axis=1) > 0
+    keep[exclusive_cumsum(n)] = True  # every polyline keeps its first point
+    owner = np.repeat(np.arange(n.size), n)
+    return flat[keep], np.bincount(owner[keep], minlength=n.size)
+
+
+def interp_arcs(t: int, flat: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """`interp_arc` of many polylines at once: concatenated points `flat` (P, d), lengths `n`
+    (each ≥ 2, no consecutive duplicates) → (len(n), t, d). Each row is computed with the same
+    floating-point operations as the one-polyline algorithm (padded rows; per-length sums)."""
+    rows, width = n.size, int(n.max())
+    mask = np.arange(width) < n[:, None]
+    pts = np.zeros((rows, width, flat.shape[1]))
+    pts[mask] = flat
+    step = np.linalg.norm(np.diff(pts, axis=1), axis=2)
+    step[~mask[:, 1:]] = 0.0
+    total = np.empty(rows)
+    for m in np.unique(n):  # np.sum over exactly each row's steps (pairwise order depends on m)
+        sel = n == m
+        total[sel] = step[sel, :m - 1].sum(axis=1)
+    chord = step / total[:, None]
+    cumarc = np.zeros((rows, width))
+    cumarc[:, 1:] = np.cumsum(chord, axis=1)
     eq = np.linspace(0, 1, t)
-    chord = step / step.sum()
-    cumarc = np.zeros(n)
-    cumarc[1:] = np.cumsum(chord)
-    bins = np.digitize(eq, bins=cumarc).astype(int)
+    bins = (np.where(mask, cumarc, np.inf)[:, None, :] <= eq[None, :, None]).sum(-1)
     bins[(bins <= 0) | (eq <= 0)] = 1
-    bins[(bins >= n) | (eq >= 1)] = n - 1
-    s = (eq - cumarc[bins - 1]) / chord[bins - 1]
-    return points[bins - 1] + (points[bins] - points[bins - 1]) * s[:, None]
+    nn = np.broadcast_to(n[:, None], bins.shape)
+    bins = np.where((bins >= nn) | (eq >= 1), nn - 1, bins)
+    r = np.arange(rows)[:, None]
+    s = (eq - cumarc[r, bins - 1]) / chord[r, bins - 1]
+    return pts[r, bins - 1] + (pts[r, bins] - pts[r, bins - 1]) * s[..., None]
 
 
 def midpoint_line(left: np.ndarray, right: np.ndarray, num: int = CENTERLINE_POINTS
                   ) -> np.ndarray:
     """(n, 2) centerline of a lane from its (M, 3) left and (N, 3) right boundaries (av2's
     `compute_midpoint_line`)."""
-    if len(left) == 1 or len(right) == 1:
-        single, arc = (left, right) if len(left) == 1 else (right, left)
-        return ((single + arc) / 2.0)[:, :2]
-    return ((interp_arc(num, left) + interp_arc(num, right)) / 2.0)[:, :2]
+    return midpoint_lines([left], [right], num)[0]
+
+
+def midpoint_lines(lefts: list[np.ndarray], rights: list[np.ndarray],
+                   num: int = CENTERLINE_POINTS) -> list[np.ndarray]:
+    """`midpoint_line` of many lanes at once (one `interp_arcs` call for all boundaries). A
+    boundary whose points are all equal counts as a one-point boundary."""
+    count = len(lefts)
+    bounds = [*lefts, *rights]
+    n0 = np.array([len(b) for b in bounds])
+    flat, n = _dedupe(np.concatenate(bounds), n0)
+    out: list[np.ndarray | None] = [None] * count
+    single = (n[:count] == 1) | (n[count:] == 1)
+    for i in np.flatnonzero(single):  # av2's compute_mid_pivot_arc
+        one, arc = (lefts[i], rights[i]) if n[i] == 1 else (rights[i], lefts[i])
+        out[i] = ((one[:1] + arc) / 2.0)[:, :2]
+    pairs = np.flatnonzero(~single)
+    if pairs.size:
+        rows = np.concatenate([pairs, pairs + count])
+        arcs = interp_arcs(num, flat[concat_ranges(exclusive_cumsum(n)[rows], n[rows])],
+                           n[rows])
+        mid = (arcs[:pairs.size] + arcs[pairs.size:]) / 2.0
+        for k, i in enumerate(pairs.tolist()):
+            out[i] = mid[k, :, :2]
+    return out  # type: ignore[return-value]
 
 
 def turn_from_geometry(centerline: np.ndarray, is_intersection: bool,
@@ -98,11 +143,9 @@ def _boundary(lane: dict, key: str, where: str) -> np.ndarray:
         xyz = np.array([[float(p["x"]), float(p["y"]), float(p.get("z", 0.0))] for p in pts])
     except (TypeError, KeyError, ValueError) as e:
         raise ValueError(f"{where}: {key} has a point without numeric x, y ({e!r})") from None
-    if not np.isfinite(xyz).all() or (np.abs(xyz[:, :2]) > MAX_ABS_COORD).any():
+    if not (np.abs(xyz[:, :2]) <= MAX_ABS_COORD).all() or not np.isfinite(xyz[:, 2]).all():
         raise ValueError(f"{where}: {key} has a non-finite or implausible coordinate "
                          f"(|x|, |y| <= {MAX_ABS_COORD:.0f} m)")
-    if len(xyz) > 1 and not (np.linalg.norm(np.diff(xyz, axis=0), axis=1) > 0).any():
-        xyz = xyz[:1]  # all points equal: a one-point boundary
     return xyz
 
 
@@ -119,7 +162,8 @@ def _optional_id(value: Any, where: str, key: str) -> int | None:
     raise ValueError(f"{where}: {key} must be an integer lane id or null")
 
 
-def _segment(key: str, lane: Any) -> LaneSegment:
+def _checked(key: str, lane: Any) -> tuple[dict, np.ndarray, np.ndarray]:
+    """The lane's JSON object and its (M, 3) left and (N, 3) right boundaries, checked."""
     where = f"lane segment {key}"
     if not isinstance(lane, dict):
         raise ValueError(f"{where}: not a JSON object")
@@ -131,36 +175,66 @@ def _segment(key: str, lane: Any) -> LaneSegment:
         raise ValueError(f"{where}: id {lane_id!r} is not an integer")
     if not isinstance(lane["is_intersection"], bool):
         raise ValueError(f"{where}: is_intersection must be true or false")
-    centerline = midpoint_line(_boundary(lane, "left_lane_boundary", where),
-                               _boundary(lane, "right_lane_boundary", where))
+    for k in ("left_neighbor_id", "right_neighbor_id"):
+        _optional_id(lane[k], where, k)
+    for k in ("predecessors", "successors"):
+        _ids(lane[k], where, k)
+    return (lane, _boundary(lane, "left_lane_boundary", where),
+            _boundary(lane, "right_lane_boundary", where))
+
+
+def _segment(lane: dict, centerline: np.ndarray) -> LaneSegment:
     return LaneSegment(
-        id=lane_id, centerline=centerline, has_traffic_control=False,
+        id=lane["id"], centerline=centerline, has_traffic_control=False,
         turn_direction=turn_from_geometry(centerline, lane["is_intersection"]),
         is_intersection=lane["is_intersection"],
-        l_neighbor_id=_optional_id(lane["left_neighbor_id"], where, "left_neighbor_id"),
-        r_neighbor_id=_optional_id(lane["right_neighbor_id"], where, "right_neighbor_id"),
-        predecessors=_ids(lane["predecessors"], where, "predecessors"),
-        successors=_ids(lane["successors"], where, "successors"),
+        l_neighbor_id=lane["left_neighbor_id"], r_neighbor_id=lane["right_neighbor_id"],
+        predecessors=tuple(lane["predecessors"]), successors=tuple(lane["successors"]),
     )
+
+
+def _bboxes(centerlines: list[np.ndarray]) -> np.ndarray:
+    """`halluc_bbox` of every centerline; the 10-point ones in one vectorised pass (the same
+    operations per lane)."""
+    out = np.empty((len(centerlines), 4))
+    n = np.array([len(c) for c in centerlines])
+    full = np.flatnonzero(n == CENTERLINE_POINTS)
+    if full.size:
+        c = np.stack([centerlines[i] for i in full])
+        tangent = np.gradient(c, axis=1)
+        norm = np.linalg.norm(tangent, axis=2, keepdims=True)
+        normal = np.stack([-tangent[..., 1], tangent[..., 0]], axis=2) / np.maximum(norm, 1e-12)
+        poly = np.concatenate([c + HALLUC_HALF_WIDTH * normal, c - HALLUC_HALF_WIDTH * normal],
+                              axis=1)
+        out[full] = np.concatenate([poly.min(axis=1), poly.max(axis=1)], axis=1)
+    for i in np.flatnonzero(n != CENTERLINE_POINTS):
+        out[i] = halluc_bbox(centerlines[i])
+    return out
 
 
 def parse_log_map(data: bytes, source: str, city: Av2City) -> CityMap:
     """The lane graph of one log map JSON (raises `DataError` naming `source`)."""
     try:
         doc = json.loads(data)
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
         raise DataError(source, f"not valid JSON (truncated or corrupt?): {e}") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("lane_segments"), dict):
         raise DataError(source, "no lane_segments object (not an Argoverse 2 log map)")
     try:
-        segments = [_segment(k, v) for k, v in doc["lane_segments"].items()]
+        lanes = sorted((_checked(k, v) for k, v in doc["lane_segments"].items()),
+                       key=lambda t: t[0]["id"])
     except ValueError as e:
         raise DataError(source, str(e)) from None
-    segments.sort(key=lambda s: s.id)
-    for a, b in zip(segments, segments[1:], strict=False):
-        if a.id == b.id:
-            raise DataError(source, f"lane segment id {a.id} appears twice")
-    return CityMap.from_segments(city, mirror_topology(segments), source=source)
+    for a, b in zip(lanes, lanes[1:], strict=False):
+        if a[0]["id"] == b[0]["id"]:
+            raise DataError(source, f"lane segment id {a[0]['id']} appears twice")
+    if not lanes:
+        return CityMap.from_segments(city, [], source=source)
+    centerlines = midpoint_lines([t[1] for t in lanes], [t[2] for t in lanes])
+    segments = mirror_topology([_segment(t[0], c)
+                                for t, c in zip(lanes, centerlines, strict=True)])
+    return CityMap(city=city, segments=tuple(segments), halluc_bbox=_bboxes(centerlines),
+                   source=source)
 
 
 def mirror_topology(segments: list[LaneSegment]) -> list[LaneSegment]:

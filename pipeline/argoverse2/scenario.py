@@ -93,13 +93,14 @@ def parse_scenario(data: bytes, source: str, scenario_id: str | None = None,
     test split, whose files hold the observed steps only (train/val need 110 timestamps).
     """
     try:
-        table = pq.read_table(pa.BufferReader(data))
+        pf = pq.ParquetFile(pa.BufferReader(data))
+        missing = [c for c in REQUIRED_COLUMNS if c not in pf.schema_arrow.names]
+        if missing:
+            raise DataError(source, f"missing column(s) {', '.join(missing)}")
+        table = pf.read(columns=list(REQUIRED_COLUMNS))
     except (pa.ArrowInvalid, OSError) as e:
         raise DataError(source, f"not a readable Parquet file (truncated or corrupt?): "
                                 f"{str(e)[:200]}") from None
-    missing = [c for c in REQUIRED_COLUMNS if c not in table.column_names]
-    if missing:
-        raise DataError(source, f"missing column(s) {', '.join(missing)}")
     if table.num_rows == 0:
         raise DataError(source, "no rows")
     sid, focal, city_name, num_ts, start, end = (_single(table, c, source) for c in _PER_SCENARIO)
