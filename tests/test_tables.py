@@ -434,10 +434,17 @@ def test_parallel_run_through_the_dvc_queue(table_project: tuple[Path, str, floa
     path, _, _ = table_project
     out = _run(path, "ssl-lanes", "table", "run", "d2i", "--seeds", "1", "--jobs", "2",
                *[a for x in E2E_EXTRAS for a in ("-S", x)])
-    done = _progress(out)
-    assert [n for n, _, _ in done] == ["d2i-classification-s0", "d2i-regression-s0"], out
-    for _, ran, cached in done:  # the data of the pretext run, from the run-cache
-        assert DATA_STAGES <= set(cached) and "train" in ran, out
+    done = dict((n, (ran, cached)) for n, ran, cached in _progress(out))
+    assert sorted(done) == ["d2i-classification-s0", "d2i-regression-s0"], out
+    for ran, cached in done.values():  # the data of the pretext run, from the run-cache
+        assert DATA_STAGES <= set(cached) and not DATA_STAGES & set(ran), out
+    assert {"train", "evaluate"} <= set(done["d2i-classification-s0"][0]), out
+    # d2i regression is the default d2i loss: the same params as pretext-d2i-s0, whose train and
+    # evaluate outputs the run-cache restores instead of training again.
+    assert {"train", "evaluate"} <= set(done["d2i-regression-s0"][1]), out
     rows = read_csv(_run(path, "ssl-lanes", "table", "show", "d2i", "--format", "csv"))
     assert [(r["row"], r["seeds"]) for r in rows] == [("classification", "1"),
                                                       ("regression", "1")]
+    doc = json.loads(_run(path, sys.executable, "-m", "dvc", "exp", "show", "--json"))
+    metrics = fixture_metrics([e for e in doc if e.get("rev") != "workspace"])
+    assert metrics["d2i-regression-s0"] == metrics["pretext-d2i-s0"]
