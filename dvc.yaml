@@ -86,8 +86,10 @@ stages:
       - maneuver_labels
     outs:
       - ${maneuver_labels.out}
-      - results/maneuvers_report.json:  # per-split counts, confusion matrices, recall
-          cache: false
+      # per-split counts, confusion matrices, recall; cached like the labels, because DVC keeps
+      # no run-cache entry for a stage with an uncached plain output (every experiment would
+      # recompute the labels)
+      - results/maneuvers_report.json
     metrics:
       - results/maneuvers.json:
           cache: false

@@ -420,9 +420,6 @@ def test_table_run_then_show_equals_dvc_exp_show(table_project: tuple[Path, str,
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="dvc.yaml: maneuvers declares results/maneuvers_report.json "
-                   "as an `outs` entry with cache: false, and DVC saves no run-cache entry for a "
-                   "stage with an uncached plain output, so every experiment recomputes the labels")
 def test_maneuver_labels_come_from_the_run_cache(table_project: tuple[Path, str, float]) -> None:
     _, out, _ = table_project
     for name, ran, cached in _progress(out)[1:]:
