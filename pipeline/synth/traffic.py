@@ -1,4 +1,10 @@
-"""Synthetic Argoverse v1 traffic on a vector map: an AGENT doing a chosen maneuver, AV, OTHERS.
+"""Synthetic traffic on a vector map: an AGENT doing a chosen maneuver, AV, OTHERS.
+
+Horizons. A generator makes scenes of one `Horizon`: Argoverse v1's 20 observed + 30 future
+steps (`V1_HORIZON`, the default) or Argoverse 2's 50 + 60 (`AV2_HORIZON`). Below, "step 19" is
+the last observed step ("now", step 49 for AV2) and "3 s" the future's length (6 s for AV2, with
+the longitudinal bands of `LONGITUDINAL_X_6S`); everything else is the same model. Scenes also
+carry each row's velocity and heading (`SyntheticScene`), which only the Argoverse 2 files store.
 
 Kinematics. Every moving actor follows a lane route (a chain of successors; its polyline resampled
 finely and Gaussian-smoothed over a few metres, which rounds off lane-junction kinks) at arc length
@@ -34,7 +40,8 @@ early, have gaps, and vanish where their route leaves the map.
 from __future__ import annotations
 
 import uuid
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -43,12 +50,10 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from ..arrays import concat_ranges
-from ..constants import AV_TRACK_ID, OBS_STEPS, SAMPLING_HZ, TOTAL_STEPS
+from ..constants import AV_TRACK_ID, OBS_STEPS, PRED_STEPS, SAMPLING_HZ
 from ..types import CityMap, ForecastingSequence, Maneuver, ObjectType, TurnDirection
 
 DT = 1.0 / SAMPLING_HZ
-T19 = (OBS_STEPS - 1) * DT  # time of the last observed step
-TIMES = np.arange(TOTAL_STEPS) * DT
 
 V_MAX = 20.0  # m/s
 A_LONG_MAX = 3.5  # m/s², longitudinal, of the speed profiles
@@ -56,6 +61,7 @@ JERK_MAX = 6.0  # m/s³, longitudinal
 A_LAT_MAX = 3.0  # m/s², v²·curvature of turning AGENTs and of OTHERS
 A_CHECK = 4.0  # m/s², bound on the AGENT's finite-difference acceleration (before noise)
 OTHERS_V_MAX = 16.0
+HEADING_MIN_SPEED = 0.5  # m/s; slower actors take their heading from the lane (`SyntheticScene`)
 _TURN_V_MAX = 10.0
 
 #: Default AGENT maneuver weights, indexed by `Maneuver` code. Lane changes drive at maintain or
@@ -66,6 +72,14 @@ LONGITUDINAL_X = {
     Maneuver.DECELERATE: (0.5, 16.0),
     Maneuver.MAINTAIN_SPEED: (19.0, 33.0),
     Maneuver.ACCELERATE: (36.5, 62.0),
+}
+#: The bands 6 s after "now" (Argoverse 2 scenes, `AV2_HORIZON`): the same speed profiles run
+#: 3 s longer (decelerate 2-37 m, maintain 41-65 m, accelerate 62-108 m undrawn), cut to leave
+#: 6 m gaps.
+LONGITUDINAL_X_6S = {
+    Maneuver.DECELERATE: (1.0, 34.0),
+    Maneuver.MAINTAIN_SPEED: (40.0, 62.0),
+    Maneuver.ACCELERATE: (68.0, 110.0),
 }
 STRAIGHT_MAX_DEG = 18.0  # |endpoint angle| of longitudinal classes and lane changes
 TURN_MIN_DEG = 22.0  # |endpoint angle| of turns
@@ -84,8 +98,37 @@ _LANE_CHANGE_MIN_M = 15.0  # shortest distance over which the AGENT changes lane
 _MAX_LANES = 24  # per route direction
 _MAX_TRIES = 200
 _KEY = 1e6  # separates actors in flattened arc-length keys (routes are far shorter)
-_OTHERS_BACK = 1.9 * OTHERS_V_MAX + 5.0
-_OTHERS_AHEAD = 3.0 * OTHERS_V_MAX + 5.0
+
+
+@dataclass(frozen=True)
+class Horizon:
+    """The steps of the scenes a generator makes: `obs_steps` observed (the last one is "now")
+    and `pred_steps` future ones at `SAMPLING_HZ`, and the scene-frame endpoint x band (m) of each
+    longitudinal maneuver at the last step, which is where the AGENT's maneuver is defined."""
+
+    obs_steps: int
+    pred_steps: int
+    longitudinal_x: Mapping[Maneuver, tuple[float, float]] = field(hash=False, compare=False)
+
+    @property
+    def total_steps(self) -> int:
+        return self.obs_steps + self.pred_steps
+
+    @property
+    def now(self) -> float:
+        """Time (s) of the last observed step."""
+        return (self.obs_steps - 1) * DT
+
+    @property
+    def times(self) -> np.ndarray:
+        """Times (s) of all steps."""
+        return np.arange(self.total_steps) * DT
+
+
+#: Argoverse v1 scenes: 20 observed + 30 future steps, maneuvers 3 s after step 19.
+V1_HORIZON = Horizon(OBS_STEPS, PRED_STEPS, LONGITUDINAL_X)
+#: Argoverse 2 scenes: 50 observed + 60 future steps, maneuvers 6 s after step 49.
+AV2_HORIZON = Horizon(50, 60, LONGITUDINAL_X_6S)
 
 
 @dataclass(frozen=True)
@@ -110,6 +153,10 @@ class SyntheticScene:
     sequence: ForecastingSequence  # AGENT = track 0, then AV and OTHERS sorted by TRACK_ID
     maneuver: Maneuver  # the AGENT's true maneuver over the whole 5 s (also for test scenes)
     agent_lane_ids: tuple[int, ...]  # lanes of the AGENT's route around its track
+    #: Per row of `sequence`: velocity (R, 2) m/s and heading (R,) rad of the noise-free motion
+    #: (`_velocity_heading`); the Argoverse 2 writer stores them, the v1 CSVs have no such column.
+    velocity: np.ndarray | None = None
+    heading: np.ndarray | None = None
 
 
 class _Speed(NamedTuple):
@@ -136,23 +183,24 @@ def _tau_min(dv: np.ndarray) -> np.ndarray:
     return np.maximum(np.maximum(1.5 * a / A_LONG_MAX, np.sqrt(6.0 * a / JERK_MAX)), 0.5)
 
 
-def _arc(p: _Speed, t: np.ndarray) -> np.ndarray:
-    """Arc length s(t) - s(T19) of the profiles (n,) at times t (m,): (n, m)."""
+def _arc(p: _Speed, t: np.ndarray, now: float) -> np.ndarray:
+    """Arc length s(t) - s(now) of the profiles (n,) at times t (m,): (n, m)."""
     t = t[None, :]
-    s = p.v0[:, None] * (t - T19)
+    s = p.v0[:, None] * (t - now)
     for d, t0, tau in ((p.d1, p.t1, p.tau1), (p.d2, p.t2, p.tau2)):
         d, t0, tau = d[:, None], t0[:, None], tau[:, None]
-        s = s + d * tau * (_smooth_integral((t - t0) / tau) - _smooth_integral((T19 - t0) / tau))
+        s = s + d * tau * (_smooth_integral((t - t0) / tau) - _smooth_integral((now - t0) / tau))
     return s
 
 
-def _wobble(n: int, amplitude: float, rng: np.random.Generator) -> np.ndarray:
-    """Smooth lateral offsets (n, TOTAL_STEPS): two sinusoids, periods 5-12 s, |offset| ≤ amp."""
+def _wobble(n: int, amplitude: float, rng: np.random.Generator, times: np.ndarray
+            ) -> np.ndarray:
+    """Smooth lateral offsets (n, len(times)): two sinusoids, periods 5-12 s, |offset| ≤ amp."""
     amp = rng.uniform(0.0, amplitude, (n, 1))
     mix = rng.random((n, 1))
     omega = 2 * np.pi / rng.uniform(5.0, 12.0, (n, 2))
     phase = rng.uniform(0.0, 2 * np.pi, (n, 2))
-    wave = np.sin(omega[:, :, None] * TIMES + phase[:, :, None])
+    wave = np.sin(omega[:, :, None] * times + phase[:, :, None])
     return amp * (mix * wave[:, 0] + (1 - mix) * wave[:, 1])
 
 
@@ -241,23 +289,25 @@ def _project(q: np.ndarray, poly: np.ndarray) -> np.ndarray:
     return c[np.arange(len(q)), j]
 
 
-def scene_endpoint(xy: np.ndarray) -> np.ndarray:
-    """Scene-frame (docs/format.md#scene-frame) position of a (TOTAL_STEPS, 2) track's end."""
-    v = xy[OBS_STEPS - 2] - xy[OBS_STEPS - 1]
+def scene_endpoint(xy: np.ndarray, obs_steps: int = OBS_STEPS) -> np.ndarray:
+    """Scene-frame (docs/format.md#scene-frame) position of a whole track's (T, 2) last point;
+    "now" is step `obs_steps` - 1."""
+    v = xy[obs_steps - 2] - xy[obs_steps - 1]
     theta = np.pi - np.arctan2(v[1], v[0])
     c, s = np.cos(theta), np.sin(theta)
-    d = xy[-1] - xy[OBS_STEPS - 1]
+    d = xy[-1] - xy[obs_steps - 1]
     return np.array([c * d[0] - s * d[1], s * d[0] + c * d[1]])
 
 
-def _signature_ok(xy: np.ndarray, maneuver: Maneuver, longitudinal: Maneuver) -> bool:
-    x, y = scene_endpoint(xy)
+def _signature_ok(xy: np.ndarray, maneuver: Maneuver, longitudinal: Maneuver,
+                  horizon: Horizon) -> bool:
+    x, y = scene_endpoint(xy, horizon.obs_steps)
     angle = np.degrees(np.arctan2(y, x))
     if maneuver == Maneuver.TURN_LEFT:
         return bool(angle >= TURN_MIN_DEG)
     if maneuver == Maneuver.TURN_RIGHT:
         return bool(angle <= -TURN_MIN_DEG)
-    lo, hi = LONGITUDINAL_X[longitudinal]
+    lo, hi = horizon.longitudinal_x[longitudinal]
     return bool(abs(angle) <= STRAIGHT_MAX_DEG and lo <= x <= hi)
 
 
@@ -267,11 +317,31 @@ def _kinematics_ok(xy: np.ndarray) -> bool:
     return bool(v.max() <= V_MAX and a.max() <= A_CHECK)
 
 
+def _velocity_heading(clean: np.ndarray, tangent: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity (..., T, 2) in m/s and heading (..., T) in rad of noise-free tracks (..., T, 2):
+    central differences (one-sided at the ends); the heading is the velocity's direction, or the
+    path tangent's where the actor is slower than `HEADING_MIN_SPEED` (parked, stopping)."""
+    vel = np.gradient(clean, DT, axis=-2)
+    moving = np.linalg.norm(vel, axis=-1) >= HEADING_MIN_SPEED
+    heading = np.where(moving, np.arctan2(vel[..., 1], vel[..., 0]),
+                       np.arctan2(tangent[..., 1], tangent[..., 0]))
+    return vel, heading
+
+
 class TrafficGenerator:
     """Generates scenes on one city map; routing and spawn structures are built once here."""
 
-    def __init__(self, city_map: CityMap, profile: TrafficProfile):
-        self.map, self.profile = city_map, profile
+    def __init__(self, city_map: CityMap, profile: TrafficProfile,
+                 horizon: Horizon = V1_HORIZON):
+        self.map, self.profile, self.horizon = city_map, profile, horizon
+        h = horizon
+        self._now, self._times = h.now, h.times
+        # Route lengths (m) behind / ahead of the spawn point: the OTHERS' history and future at
+        # OTHERS_V_MAX; a turning AGENT's whole scene and its future at _TURN_V_MAX.
+        self._others_back = (h.obs_steps - 1) / SAMPLING_HZ * OTHERS_V_MAX + 5.0
+        self._others_ahead = h.pred_steps / SAMPLING_HZ * OTHERS_V_MAX + 5.0
+        self._turn_back = h.total_steps / SAMPLING_HZ * _TURN_V_MAX + 7.0
+        self._turn_ahead = h.pred_steps / SAMPLING_HZ * _TURN_V_MAX + 7.0
         m = city_map
         n_lanes = m.num_lanes
         self._pts = m.centerline_points
@@ -471,14 +541,16 @@ class TrafficGenerator:
             d2 = u(-1.0, 1.5, n)
         d1, t1 = u(-1.5, 1.5, n), u(-1.0, 1.0, n)
         tau1 = _tau_min(d1) * u(1.0, 1.5, n)
-        t2 = u(T19, T19 + 0.5, n)
+        now = self._now
+        t2 = u(now, now + 0.5, n)
         tau2 = _tau_min(d2) * u(1.0, 1.4, n)
         p = _Speed(v19 - d1, d1, t1, tau1, d2, t2, tau2)
         top = np.maximum(np.maximum(p.v0, v19), v19 + d2)
-        ok = (t1 + tau1 <= T19) & (p.v0 >= 0) & (top <= min(cap, V_MAX - 0.5))
-        future = _arc(p, TIMES[-1:])[:, 0]
-        if kind in LONGITUDINAL_X:
-            lo, hi = LONGITUDINAL_X[kind]
+        ok = (t1 + tau1 <= now) & (p.v0 >= 0) & (top <= min(cap, V_MAX - 0.5))
+        future = _arc(p, self._times[-1:], now)[:, 0]
+        bands = self.horizon.longitudinal_x
+        if kind in bands:
+            lo, hi = bands[kind]
             ok &= (future >= lo + 0.5) & (future <= hi - 0.5)
         else:
             ok &= v19 + d2 >= 1.0
@@ -495,11 +567,11 @@ class TrafficGenerator:
         return lane, s0
 
     def _agent_straight(self, kind: Maneuver, rng: np.random.Generator
-                        ) -> tuple[np.ndarray, list[int]] | None:
+                        ) -> tuple[np.ndarray, list[int], np.ndarray] | None:
         p = self._agent_speed(kind, rng)
         if p is None:
             return None
-        arc = _arc(p, TIMES)[0]
+        arc = _arc(p, self._times, self._now)[0]
         lane, s0 = self._anchor("straight", rng)
         routes, col = self._routes(np.array([lane]), np.array([s0]), 5.0 - arc[0],
                                    arc[-1] + 5.0, rng, straight=True)
@@ -510,14 +582,14 @@ class TrafficGenerator:
         xy, tan = paths.at(np.zeros(len(s), dtype=np.int64), s)
         xy += self._wobble_agent(rng)[:, None] * _normal(tan)
         lens = self._len[np.maximum(routes[0], 0)]
-        return xy, self._lanes_on(routes[0], lane_start[0], lens, s[0], s[-1])
+        return xy, self._lanes_on(routes[0], lane_start[0], lens, s[0], s[-1]), tan
 
     def _agent_turn(self, maneuver: Maneuver, rng: np.random.Generator
-                    ) -> tuple[np.ndarray, list[int]] | None:
+                    ) -> tuple[np.ndarray, list[int], np.ndarray] | None:
         pool = self._turn_pools[maneuver]
         conn = int(pool[rng.integers(pool.size)])
-        routes, col = self._routes(np.array([conn]), np.zeros(1), 5.0 * _TURN_V_MAX + 7.0,
-                                   3.0 * _TURN_V_MAX + 7.0, rng, straight=True)
+        routes, col = self._routes(np.array([conn]), np.zeros(1), self._turn_back,
+                                   self._turn_ahead, rng, straight=True)
         paths, lane_start = self._paths(routes)
         s_conn = lane_start[0, col]
         near = np.abs(paths.s - (s_conn + 0.5 * self._len[conn])) <= 0.5 * self._len[conn] + 10.0
@@ -525,13 +597,14 @@ class TrafficGenerator:
         p = self._agent_speed(maneuver, rng, cap=min(_TURN_V_MAX, np.sqrt(A_LAT_MAX / kappa)))
         if p is None:
             return None
-        arc = _arc(p, TIMES)[0]
+        arc = _arc(p, self._times, self._now)[0]
         future = arc[-1]
         start = s_conn + np.linspace(-future, 2.0, 41)
         start = start[(start + arc[0] >= 0) & (start + future <= paths.length[0])]
         if start.size == 0:
             return None
-        s = start[:, None] + arc[[OBS_STEPS - 2, OBS_STEPS - 1, -1]]
+        obs = self.horizon.obs_steps
+        s = start[:, None] + arc[[obs - 2, obs - 1, -1]]
         pts, _ = paths.at(np.zeros(s.shape, dtype=np.int64), s)
         head = pts[:, 1] - pts[:, 0]
         end = pts[:, 2] - pts[:, 1]
@@ -545,14 +618,14 @@ class TrafficGenerator:
         xy, tan = paths.at(np.zeros(len(s), dtype=np.int64), s)
         xy += self._wobble_agent(rng)[:, None] * _normal(tan)
         lens = self._len[np.maximum(routes[0], 0)]
-        return xy, self._lanes_on(routes[0], lane_start[0], lens, s[0], s[-1])
+        return xy, self._lanes_on(routes[0], lane_start[0], lens, s[0], s[-1]), tan
 
     def _agent_lane_change(self, kind: Maneuver, rng: np.random.Generator
-                           ) -> tuple[np.ndarray, list[int]] | None:
+                           ) -> tuple[np.ndarray, list[int], np.ndarray] | None:
         p = self._agent_speed(kind, rng)
         if p is None:
             return None
-        arc = _arc(p, TIMES)[0]
+        arc = _arc(p, self._times, self._now)[0]
         lane, s0 = self._anchor("lane_change", rng)
         sides = [nb for nb in (self._left, self._right)
                  if nb[lane] >= 0 and self._turn[nb[lane]] == TurnDirection.NONE]
@@ -577,8 +650,9 @@ class TrafficGenerator:
             return None
         # The blend follows arc length over the distance driven in [t_lc, t_lc + tau], so a
         # slowing AGENT also slows its sideways motion (heading ≤ ~25° off the lane).
-        t_lc, tau = rng.uniform(T19, T19 + 0.4), rng.uniform(2.8, 3.3)
-        s_lc, s_done = lane_start[0, col] + s0 + _arc(p, np.array([t_lc, t_lc + tau]))[0]
+        t_lc, tau = rng.uniform(self._now, self._now + 0.4), rng.uniform(2.8, 3.3)
+        s_lc, s_done = lane_start[0, col] + s0 + _arc(p, np.array([t_lc, t_lc + tau]),
+                                                      self._now)[0]
         w = np.clip((s - s_lc) / max(s_done - s_lc, 1e-9), 0.0, 1.0)
         w = w ** 3 * (10 - 15 * w + 6 * w ** 2)
         if s_done - s_lc < _LANE_CHANGE_MIN_M or w[-1] < 0.9:
@@ -591,14 +665,15 @@ class TrafficGenerator:
         lens = self._len[np.maximum(both, 0)]
         lanes = (self._lanes_on(both[0], lane_start[0], lens[0], s[0], s[-1])
                  + self._lanes_on(both[1], lane_start[0], lens[1], s_lc, s[-1]))
-        return xy, lanes
+        return xy, lanes, tan
 
     def _wobble_agent(self, rng: np.random.Generator) -> np.ndarray:
-        return _wobble(1, self.profile.lateral_noise, rng)[0]
+        return _wobble(1, self.profile.lateral_noise, rng, self._times)[0]
 
     def _agent(self, maneuver: Maneuver, rng: np.random.Generator
-               ) -> tuple[np.ndarray, list[int]]:
-        """The AGENT's (TOTAL_STEPS, 2) observed track and its route lanes (rows)."""
+               ) -> tuple[np.ndarray, list[int], np.ndarray, np.ndarray]:
+        """The AGENT's (T, 2) observed track over the whole horizon, its route lanes (rows), and
+        its (T, 2) velocity and (T,) heading."""
         kind = maneuver  # speed class
         if maneuver == Maneuver.LANE_CHANGE:
             kind = _LANE_CHANGE_SPEEDS[rng.integers(len(_LANE_CHANGE_SPEEDS))]
@@ -612,16 +687,18 @@ class TrafficGenerator:
             if out is None or not _kinematics_ok(out[0]):
                 continue
             xy = np.round(out[0] + rng.normal(0.0, self.profile.position_noise, out[0].shape), 4)
-            if _signature_ok(xy, maneuver, kind):
-                return xy, out[1]
+            if _signature_ok(xy, maneuver, kind, self.horizon):
+                return (xy, out[1], *_velocity_heading(out[0], out[2]))
         raise RuntimeError(f"could not place a {maneuver.name} AGENT on map "
                            f"{self.map.source or self.map.city.value!r} in {_MAX_TRIES} tries")
 
     # ---- AV and OTHERS --------------------------------------------------------------------
 
     def _others(self, centre: np.ndarray, n_others: int, num_steps: int,
-                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """Tracks (1 + k, num_steps, 2) and validity of the AV (row 0) and k ≤ n_others OTHERS."""
+                rng: np.random.Generator
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Tracks (1 + k, num_steps, 2) and validity of the AV (row 0) and k ≤ n_others OTHERS,
+        and their velocities (1 + k, num_steps, 2) and headings (1 + k, num_steps)."""
         prof = self.profile
         n = 1 + n_others + max(4, n_others // 2)  # spare OTHERS replace those never observed
         idx, dist = self._spawn_near(centre, prof.spawn_radius)
@@ -635,7 +712,7 @@ class TrafficGenerator:
         lane = self._sp_lane[sp]
         s0 = np.clip(self._sp_s[sp] + rng.uniform(-0.5, 0.5, n) * _SPAWN_SPACING, 0.0,
                      self._len[lane])
-        routes, col = self._routes(lane, s0, _OTHERS_BACK, _OTHERS_AHEAD, rng)
+        routes, col = self._routes(lane, s0, self._others_back, self._others_ahead, rng)
         paths, lane_start = self._paths(routes, _SPACING_OTHERS)
 
         u = rng.uniform
@@ -652,18 +729,20 @@ class TrafficGenerator:
         t2 = t1 + tau1 + u(0.0, 1.5, n)
         tau2 = _tau_min(d2) * u(1.0, 1.5, n)
         v0, d1, d2 = (np.where(static, 0.0, a) for a in (v0, d1, d2))
-        arc = _arc(_Speed(v0, d1, t1, tau1, d2, t2, tau2), TIMES)
+        arc = _arc(_Speed(v0, d1, t1, tau1, d2, t2, tau2), self._times, self._now)
 
         s = (lane_start[:, col] + s0)[:, None] + arc
         valid = (s >= 0.0) & (s <= paths.length[:, None])
         owner = np.broadcast_to(np.arange(n)[:, None], s.shape)
         xy, tan = paths.at(owner, s)
-        lateral = _wobble(n, prof.lateral_noise, rng)
+        lateral = _wobble(n, prof.lateral_noise, rng, self._times)
         parked = np.where(rng.random(n) < 0.5, -1.0, 1.0) * u(0.3, 1.5, n)
         lateral[static] = parked[static, None]
         xy += lateral[..., None] * _normal(tan)
         if not valid[0].all():  # the AV is always observed: where its route ends, it stopped
-            xy[0], valid[0] = xy[0, OBS_STEPS - 1].copy(), True
+            now = self.horizon.obs_steps - 1
+            xy[0], valid[0], tan[0] = xy[0, now].copy(), True, tan[0, now]
+        vel, heading = _velocity_heading(xy, tan)
         xy += rng.normal(0.0, prof.position_noise, xy.shape)
         xy, valid = np.round(xy[:, :num_steps], 4), valid[:, :num_steps]
 
@@ -688,19 +767,20 @@ class TrafficGenerator:
         kept = np.flatnonzero(ok)[:n_others] + 1
         valid[1:] = seen
         rows = np.concatenate([[0], kept])
-        return xy[rows], valid[rows]
+        return xy[rows], valid[rows], vel[rows, :num_steps], heading[rows, :num_steps]
 
     # ---- scene ----------------------------------------------------------------------------
 
     def scene(self, seq_id: int, num_steps: int, rng: np.random.Generator,
               epoch: float | None = None, maneuver: Maneuver | None = None) -> SyntheticScene:
-        """One sequence of `num_steps` steps (50 train/val, 20 test).
+        """One sequence of `num_steps` steps (Argoverse v1: 50 train/val, 20 test).
 
-        The AGENT's whole 5 s are always simulated, so test scenes carry their true maneuver too;
-        `maneuver` forces it (ValueError if the map cannot host it, see `available`).
+        The AGENT's whole horizon is always simulated, so test scenes carry their true maneuver
+        too; `maneuver` forces it (ValueError if the map cannot host it, see `available`).
         """
-        if not 2 <= num_steps <= TOTAL_STEPS:
-            raise ValueError(f"num_steps must be in [2, {TOTAL_STEPS}], got {num_steps}")
+        total = self.horizon.total_steps
+        if not 2 <= num_steps <= total:
+            raise ValueError(f"num_steps must be in [2, {total}], got {num_steps}")
         if maneuver is None:
             maneuver = Maneuver(int(np.searchsorted(self._cum_weights, rng.random(),
                                                     side="right")))
@@ -708,10 +788,11 @@ class TrafficGenerator:
             raise ValueError(f"map {self.map.source or self.map.city.value!r} cannot host a "
                              f"{Maneuver(maneuver).name} AGENT")
         maneuver = Maneuver(maneuver)
-        agent_xy, agent_rows = self._agent(maneuver, rng)
+        agent_xy, agent_rows, agent_vel, agent_heading = self._agent(maneuver, rng)
         prof = self.profile
         n_others = int(rng.integers(prof.min_others, prof.max_others + 1))
-        xy, valid = self._others(agent_xy[OBS_STEPS - 1], n_others, num_steps, rng)
+        xy, valid, vel, heading = self._others(agent_xy[self.horizon.obs_steps - 1], n_others,
+                                               num_steps, rng)
         start = 3.15e8 + rng.uniform(0.0, 1e6) if epoch is None else epoch
         timestamps = np.round(start + DT * np.arange(num_steps), 6)
 
@@ -730,4 +811,7 @@ class TrafficGenerator:
             track_ids=track_ids, object_types=types, row_track=row_track.astype(np.int32),
             row_step=row_step.astype(np.int16), xy=pos[seen])
         lanes = tuple(dict.fromkeys(int(self.map.lane_ids[r]) for r in agent_rows))
-        return SyntheticScene(sequence=seq, maneuver=maneuver, agent_lane_ids=lanes)
+        vel = np.concatenate([agent_vel[None, :num_steps], vel[order]])[seen]
+        heading = np.concatenate([agent_heading[None, :num_steps], heading[order]])[seen]
+        return SyntheticScene(sequence=seq, maneuver=maneuver, agent_lane_ids=lanes,
+                              velocity=vel, heading=heading)
