@@ -20,6 +20,7 @@ stages:
       - pipeline/argoverse/__init__.py
       - pipeline/argoverse/forecasting.py
       - pipeline/argoverse/map_files.py
+      - pipeline/argoverse2  # the Argoverse 2 file names, steps and boundary midlines
       - pipeline/synth
     params:
       - synth

@@ -14,6 +14,7 @@ synth:
   profile: default   # tiny | default | dense
   seed: 0
   out: data/synthetic
+  format: argoverse1 # argoverse1 | argoverse2 (110-step scenes; with model.num_preds: 60)
   train: null        # sequence counts per split; null keeps the profile's preset
   val: null
   test: null

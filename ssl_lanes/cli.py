@@ -18,7 +18,7 @@ from pathlib import Path
 
 from .errors import SSLLanesError
 from .files import atomic_write_json
-from .params import Device, Params, SynthProfileName, load_params
+from .params import Device, Params, SynthFormat, SynthProfileName, load_params
 
 
 def _cmd_synth(args: argparse.Namespace, params: Params) -> int:
@@ -34,6 +34,7 @@ def _cmd_synth(args: argparse.Namespace, params: Params) -> int:
         seed=args.seed if args.seed is not None else p.seed,
         counts=counts,
         workers=args.workers,
+        data_format=args.format or p.format,
     )
     print(json.dumps(asdict(summary), indent=2))
     return 0
@@ -160,6 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     synth = sub.add_parser("synth", help="write the synthetic two-city dataset (Argoverse layout)")
     synth.add_argument("--profile", choices=typing.get_args(SynthProfileName))
+    synth.add_argument("--format", choices=typing.get_args(SynthFormat),
+                       help="on-disk layout (default: params synth.format)")
     synth.add_argument("--seed", type=int)
     synth.add_argument("--out", help="dataset root to (re)create")
     for split in ("train", "val", "test"):

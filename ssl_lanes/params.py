@@ -26,6 +26,9 @@ T = TypeVar("T")
 HeadKind = Literal["linear", "mlp"]
 #: The named synthetic datasets (`pipeline/synth/profiles.py`).
 SynthProfileName = Literal["tiny", "default", "dense"]
+#: On-disk layout `ssl-lanes synth` writes (docs/format.md): Argoverse v1 CSVs + city maps, or
+#: Argoverse 2 scenario Parquet + log map JSON folders (110-step scenes).
+SynthFormat = Literal["argoverse1", "argoverse2"]
 #: A bad raw sequence fails the split, or is skipped and listed in the split's report.
 OnError = Literal["fail", "skip"]
 #: Scene rotation during training: none, uniform random, or the paper's 12 × 30°.
@@ -62,6 +65,9 @@ class SynthParams:
     profile: SynthProfileName = "default"
     seed: int = 0
     out: str = "data/synthetic"
+    #: argoverse2: the same cities in the Argoverse 2 layout; `data.format: auto` then reads the
+    #: root as Argoverse 2 (needs `model.num_preds: 60`; README "Using Argoverse 2").
+    format: SynthFormat = "argoverse1"
     #: Per-split sequence counts; None keeps the profile's preset.
     train: int | None = None
     val: int | None = None

@@ -1,9 +1,15 @@
-"""Write a whole synthetic dataset root in the released Argoverse v1 layout.
+"""Write a whole synthetic dataset root in the released Argoverse v1 or Argoverse 2 layout.
 
+Argoverse v1 (`data_format="argoverse1"`, the default):
     ROOT/map_files/pruned_argoverse_{MIA_10316,PIT_10314}_vector_map.xml (+ tableidx JSON, bbox npy)
     ROOT/train/data/<id>.csv, ROOT/val/data/<id>.csv, ROOT/test_obs/data/<id>.csv
+Argoverse 2 (`"argoverse2"`; the same two cities, 110-step scenes, `av2.py`):
+    ROOT/{train,val,test}/<scenario_id>/scenario_<scenario_id>.parquet
+    ROOT/{train,val,test}/<scenario_id>/log_map_archive_<scenario_id>.json
+Both:
     ROOT/SYNTHETIC.json       generator version, seed, profile, counts, measured density
-    ROOT/ground_truth.csv     per sequence: split, seq_id, city, the AGENT's true maneuver
+    ROOT/ground_truth.csv     per sequence: split, seq_id, city, the AGENT's true maneuver (AV2:
+                              the shards' seq_id of the scenario, its city name, + scenario_id)
 
 Every sequence draws from its own seed (root seed, split, index), so the bytes do not depend on
 the number of worker processes. The root is built under a temporary name and swapped in at the end
@@ -24,16 +30,18 @@ import numpy as np
 from tqdm import tqdm
 
 from ssl_lanes.files import atomic_folder
-from ssl_lanes.params import SynthProfileName
+from ssl_lanes.params import SynthFormat, SynthProfileName
 
 from ..argoverse.forecasting import write_forecasting_csv
 from ..argoverse.map_files import write_map_files
 from ..arrays import concat_ranges
 from ..constants import MAP_DIR, OBS_STEPS, SPLIT_DIRS, SPLIT_STEPS, SPLITS
 from ..types import City, CityMap, Maneuver
+from .av2 import LOCAL_MAP_RADIUS, LocalMaps, write_scenario
+from .av2 import SPLIT_STEPS as AV2_SPLIT_STEPS
 from .profiles import PROFILES, SynthProfile
 from .roads import generate_city
-from .traffic import TrafficGenerator
+from .traffic import AV2_HORIZON, V1_HORIZON, TrafficGenerator
 
 #: Bump when the generator's output changes for the same seed and profile.
 GENERATOR_VERSION = "1.0"
@@ -50,7 +58,8 @@ class SynthSummary:
     lanes_per_city: dict[str, int]
     seconds: float
     mean_lane_nodes_100m: float
-    mean_actors_step19_100m: float
+    mean_actors_step19_100m: float  # Argoverse 2: at step 49
+    format: str = "argoverse1"
 
 
 # Per-process state for worker processes (set once by _init_worker, read by _make_sequence).
@@ -62,8 +71,10 @@ def _sequence_seed(seed: int, split_index: int, index: int) -> np.random.SeedSeq
 
 
 def _init_worker(generators: dict[City, TrafficGenerator], maps: dict[City, CityMap],
-                 out: Path, mia_fraction: float) -> None:
-    _STATE.update(generators=generators, maps=maps, out=out, mia_fraction=mia_fraction)
+                 out: Path, mia_fraction: float, local: dict[City, LocalMaps] | None = None
+                 ) -> None:
+    _STATE.update(generators=generators, maps=maps, out=out, mia_fraction=mia_fraction,
+                  local=local)
 
 
 def _density(city_map: CityMap, step19: np.ndarray) -> tuple[int, int]:
@@ -84,11 +95,18 @@ def _density(city_map: CityMap, step19: np.ndarray) -> tuple[int, int]:
     return nodes, actors
 
 
-def _make_sequence(job: tuple[int, int, int, int]) -> tuple[str, int, str, int, int, int]:
+def _make_sequence(job: tuple[int, int, int, int]) -> tuple:
+    """(split, seq_id, city, maneuver code, lane nodes, actors[, scenario_id]) of one written
+    sequence (lane nodes and actors within ±100 m of the AGENT "now")."""
     seed, split_index, index, seq_id = job
     rng = np.random.default_rng(_sequence_seed(seed, split_index, index))
     city = City.MIA if rng.random() < _STATE["mia_fraction"] else City.PIT
     split = SPLITS[split_index]
+    if _STATE["local"] is not None:  # Argoverse 2
+        scene = _STATE["generators"][city].scene(seq_id, AV2_SPLIT_STEPS[split], rng)
+        w = write_scenario(_STATE["out"] / split, scene, _STATE["local"][city], rng)
+        return (split, w.seq_id, w.city, int(scene.maneuver), w.lane_nodes_100m,
+                w.actors_now_100m, w.scenario_id, w.lanes)
     scene = _STATE["generators"][city].scene(seq_id, SPLIT_STEPS[split], rng)
     seq = scene.sequence
     write_forecasting_csv(_STATE["out"] / SPLIT_DIRS[split] / f"{seq_id}.csv", seq)
@@ -107,17 +125,22 @@ def _jobs(seed: int, counts: dict[str, int]) -> Iterator[tuple[int, int, int, in
 
 
 def _generate_into(tmp: Path, out: Path, profile: str, seed: int, spec: SynthProfile,
-                   n: dict[str, int], workers: int | None, start: float) -> SynthSummary:
+                   n: dict[str, int], workers: int | None, start: float,
+                   data_format: SynthFormat = "argoverse1") -> SynthSummary:
+    av2 = data_format == "argoverse2"
     maps: dict[City, CityMap] = {}
     for i, city in enumerate(City):
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(100 + i,)))
         maps[city] = CityMap.from_segments(city, generate_city(city, spec.roads, rng))
-        write_map_files(tmp / MAP_DIR, maps[city])
-    generators = {c: TrafficGenerator(m, spec.traffic) for c, m in maps.items()}
+        if not av2:
+            write_map_files(tmp / MAP_DIR, maps[city])
+    horizon = AV2_HORIZON if av2 else V1_HORIZON
+    generators = {c: TrafficGenerator(m, spec.traffic, horizon) for c, m in maps.items()}
+    local = {c: LocalMaps(m) for c, m in maps.items()} if av2 else None
 
     jobs = list(_jobs(seed, n))
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) // 50 + 1))
-    init = (generators, maps, tmp, spec.mia_fraction)
+    init = (generators, maps, tmp, spec.mia_fraction, local)
     bar = tqdm(total=len(jobs), desc=f"synth {profile}", unit="seq", smoothing=0.1)
     rows = []
     if workers == 1:
@@ -135,8 +158,13 @@ def _generate_into(tmp: Path, out: Path, profile: str, seed: int, spec: SynthPro
         if workers > 1:
             pool.terminate()
 
-    lines = ["split,seq_id,city,maneuver"]
-    lines += [f"{sp},{sid},{city},{Maneuver(m).name.lower()}" for sp, sid, city, m, _, _ in rows]
+    if av2:
+        lines = ["split,seq_id,city,maneuver,scenario_id"]
+        lines += [f"{r[0]},{r[1]},{r[2]},{Maneuver(r[3]).name.lower()},{r[6]}" for r in rows]
+    else:
+        lines = ["split,seq_id,city,maneuver"]
+        lines += [f"{sp},{sid},{city},{Maneuver(m).name.lower()}"
+                  for sp, sid, city, m, _, _ in rows]
     (tmp / GROUND_TRUTH_FILE).write_text("\n".join(lines) + "\n")
     nodes = np.array([r[4] for r in rows], dtype=float)
     actors = np.array([r[5] for r in rows], dtype=float)
@@ -146,6 +174,7 @@ def _generate_into(tmp: Path, out: Path, profile: str, seed: int, spec: SynthPro
         seconds=round(time.perf_counter() - start, 3),
         mean_lane_nodes_100m=round(float(nodes.mean()), 1) if rows else 0.0,
         mean_actors_step19_100m=round(float(actors.mean()), 1) if rows else 0.0,
+        format=data_format,
     )
     meta = {
         "synthetic": True,
@@ -159,14 +188,25 @@ def _generate_into(tmp: Path, out: Path, profile: str, seed: int, spec: SynthPro
         "mean_actors_at_step19_within_100m": summary.mean_actors_step19_100m,
         "maneuver_counts": {m.name.lower(): int(sum(r[3] == m for r in rows)) for m in Maneuver},
     }
+    if av2:  # keys of Argoverse 2 roots only (v1 roots keep their bytes)
+        lanes = np.array([r[7] for r in rows], dtype=float)
+        meta.update({
+            "format": data_format,
+            "steps": {"observed": horizon.obs_steps, "future": horizon.pred_steps},
+            "local_map_radius_m": LOCAL_MAP_RADIUS,
+            "mean_lanes_per_local_map": round(float(lanes.mean()), 1) if rows else 0.0,
+        })
+        meta["mean_actors_at_step49_within_100m"] = meta.pop("mean_actors_at_step19_within_100m")
     (tmp / METADATA_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     return summary
 
 
 def generate_dataset(out: str | Path, profile: SynthProfileName = "default", seed: int = 0,
                      counts: dict[str, int | None] | None = None,
-                     workers: int | None = None) -> SynthSummary:
-    """Generate the dataset root `out` (replacing it) and return what was written."""
+                     workers: int | None = None,
+                     data_format: SynthFormat = "argoverse1") -> SynthSummary:
+    """Generate the dataset root `out` (replacing it) in the `data_format` layout and return what
+    was written."""
     spec = PROFILES[profile]
     n = {s: getattr(spec, s) for s in SPLITS}
     n.update({k: v for k, v in (counts or {}).items() if v is not None})
@@ -174,6 +214,7 @@ def generate_dataset(out: str | Path, profile: SynthProfileName = "default", see
     out = Path(out)
     with atomic_folder(out) as tmp:  # one writer; the path holds the old or the new root
         for split in SPLITS:
-            (tmp / SPLIT_DIRS[split]).mkdir(parents=True)
-        summary = _generate_into(tmp, out, profile, seed, spec, n, workers, start)
+            (tmp / (split if data_format == "argoverse2" else SPLIT_DIRS[split])).mkdir(
+                parents=True)
+        summary = _generate_into(tmp, out, profile, seed, spec, n, workers, start, data_format)
     return summary
