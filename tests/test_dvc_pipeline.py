@@ -16,6 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 import yaml
 
@@ -230,3 +231,26 @@ def test_share_through_local_remote(project: Path, tmp_path: Path) -> None:
     assert "Running stage" not in out
     assert filecmp.cmp(clone / "data/shards/train/part-00000.parquet",
                        project / "data/shards/train/part-00000.parquet", shallow=False)
+
+
+def test_synthetic_argoverse2_runs_end_to_end_with_two_switches(tmp_path: Path) -> None:
+    """README "Using Argoverse 2": `synth.format=argoverse2` and `model.num_preds=60` run every
+    stage on the synthetic cities in the Argoverse 2 layout (data.format auto picks the adapter;
+    maneuver labels at the 6 s endpoint, docs/labels.md)."""
+    project = make_project(tmp_path / "av2")
+    out = run(project, "dvc", "exp", "run", "-n", "av2", "-S", "synth.format=argoverse2",
+              "-S", "model.num_preds=60")
+    ran = {line.split("'")[1] for line in out.splitlines() if line.startswith("Running stage")}
+    assert ran == STAGES, out
+    root = project / "data/synthetic"
+    assert json.loads((root / "SYNTHETIC.json").read_text())["format"] == "argoverse2"
+    assert not (root / "map_files").exists() and any((root / "val").glob("*/scenario_*.parquet"))
+    for split in ("train", "val", "test"):
+        part = sorted((project / "data/shards" / split).glob("part-*.parquet"))[0]
+        meta = pq.read_schema(part).metadata
+        assert (meta[b"ssl_lanes.obs_steps"], meta[b"ssl_lanes.future_steps"]) == (b"50", b"60")
+    labels = json.loads((project / "results/maneuvers.json").read_text())
+    assert labels["train_agreement"] >= 0.8 and labels["val_agreement"] >= 0.8, labels
+    metrics = json.loads((project / "results/evaluate/metrics.json").read_text())
+    assert metrics["param_count"] == 1_889_041 and metrics["num_scenes"] > 0
+    assert "av2" in run(project, "dvc", "exp", "show", "--no-pager", "--md")
