@@ -11,12 +11,15 @@ import scipy.sparse as sp
 
 from ssl_lanes.pipeline.preprocess import (
     LaneGraph,
+    MapQuery,
     PreprocessConfig,
     build_lane_graph,
     dilated_edges,
     preprocess_scene,
+    preprocess_scenes,
     to_scene,
 )
+from ssl_lanes.pipeline.preprocess.record import record_arrays
 from ssl_lanes.pipeline.types import City, CityMap, LaneSegment, ObjectType
 from ssl_lanes.testing import lane, make_sequence, random_city_map, random_sequence, tiny_map
 
@@ -142,6 +145,18 @@ def test_dilated_edges_match_scipy(seed: int) -> None:
     for k, (g, want) in enumerate(zip(got, scipy_powers(e, n, 6), strict=True)):
         assert g.dtype == np.int32
         assert np.all(np.diff(g[:, 0].astype(np.int64) * n + g[:, 1]) > 0), "sorted, unique"
+        assert set(map(tuple, g.tolist())) == want, f"scale {k}"
+
+
+def test_dilated_edges_of_a_large_graph_match_scipy() -> None:
+    """More than 2**15 nodes: keys no longer fit int32."""
+    rng = np.random.default_rng(7)
+    n = 40_000
+    e = np.concatenate([rng.integers(0, n, size=(600, 2)),  # chains and a few branches
+                        np.stack([np.arange(1, 500), np.arange(0, 499)], axis=1)])
+    for k, (g, want) in enumerate(zip(dilated_edges(e, n, 6), scipy_powers(e, n, 6),
+                                      strict=True)):
+        assert g.dtype == np.int32
         assert set(map(tuple, g.tolist())) == want, f"scale {k}"
 
 
@@ -322,3 +337,40 @@ def test_left_right_ties_go_to_the_lowest_node_index() -> None:
     g = build_lane_graph(m, np.zeros(2), 0.0, CFG)
     assert edges(g.left) == [[0, 1]]
     assert edges(g.right) == []
+
+
+# --- many scenes at once ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("with_future", [True, False])
+def test_batched_scenes_equal_scene_by_scene(with_future: bool) -> None:
+    """preprocess_scenes on scenes of two maps, interleaved, with and without MapQuery, plus a
+    scene with no lanes and one with the same map object twice: every array equals
+    preprocess_scene's, byte for byte (no index leaks across the scenes of a batch)."""
+    rng = np.random.default_rng(11)
+    maps = [random_city_map(rng, n_streets=4, block=45.0, max_lanes=3, pieces=3,
+                            points=(2, 9), drop_ref=0.15, single_point=0.05),
+            CityMap.from_segments(City.PIT, random_city_map(
+                rng, n_streets=3, block=60.0, max_lanes=2, pieces=2, points=(3, 8)).segments)]
+    seqs, on = [], []
+    for i in range(37):
+        m = maps[int(rng.random() < 0.4)]
+        seq = random_sequence(rng, m, n_tracks=12, seq_id=i, spread=60.0)
+        if i == 17:  # far from every lane
+            seq = replace(seq, xy=seq.xy + 1e5)
+        seqs.append(seq)
+        on.append(m)
+    queries = {id(m): MapQuery.of(m) for m in maps}
+    cfg = replace(CFG, pred_range=(-40.0, 60.0, -50.0, 45.0))
+    want = [record_arrays(preprocess_scene(s, m, cfg, with_future))
+            for s, m in zip(seqs, on, strict=True)]
+    assert sum(len(w["left"]) for w in want) > 0 and len(want[17]["lane_ids"]) == 0
+    for city_maps in (on, [queries[id(m)] for m in on]):
+        got = preprocess_scenes(seqs, city_maps, cfg, with_future)
+        for rec, w, seq in zip(got, want, seqs, strict=True):
+            assert rec.seq_id == seq.seq_id
+            for name, arr in record_arrays(rec).items():
+                if w[name] is None:
+                    assert arr is None, name
+                    continue
+                assert arr.dtype == w[name].dtype and arr.shape == w[name].shape, name
+                assert arr.tobytes() == w[name].tobytes(), name

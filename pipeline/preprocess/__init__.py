@@ -2,12 +2,28 @@
 
 from .config import PreprocessConfig
 from .d2i import d2i_labels, lane_hops
-from .lane_graph import LaneGraph, build_lane_graph, dilated_edges
-from .record import SceneRecord, preprocess_scene
-from .scene import SceneActors, normalise_scene, scene_rotation, to_scene, to_world
+from .lane_graph import (
+    LaneGraph,
+    LaneGraphs,
+    MapQuery,
+    build_lane_graph,
+    build_lane_graphs,
+    dilated_edges,
+)
+from .record import SceneRecord, preprocess_scene, preprocess_scenes
+from .scene import (
+    SceneActors,
+    normalise_scene,
+    normalise_scenes,
+    scene_frame,
+    scene_rotation,
+    to_scene,
+    to_world,
+)
 
 __all__ = [
-    "LaneGraph", "PreprocessConfig", "SceneActors", "SceneRecord", "build_lane_graph",
-    "d2i_labels", "dilated_edges", "lane_hops", "normalise_scene", "preprocess_scene",
-    "scene_rotation", "to_scene", "to_world",
+    "LaneGraph", "LaneGraphs", "MapQuery", "PreprocessConfig", "SceneActors", "SceneRecord",
+    "build_lane_graph", "build_lane_graphs", "d2i_labels", "dilated_edges", "lane_hops",
+    "normalise_scene", "normalise_scenes", "preprocess_scene", "preprocess_scenes",
+    "scene_frame", "scene_rotation", "to_scene", "to_world",
 ]

@@ -13,24 +13,27 @@ def lane_hops(num_lanes: int, pairs: Sequence[np.ndarray], sources: np.ndarray) 
     """Hop count (int16) of every lane from the nearest source lane, −1 where unreachable.
 
     `pairs`: (P, 2) lane-index arrays, used as undirected edges; `sources`: (L,) bool.
-    Frontier BFS on a dense adjacency (L is a scene's lane count, ~100s).
+    Frontier BFS over the edge list; edges into reached lanes are dropped as it goes, so the
+    cost is O(P) per hop whatever L is (a batch of scenes is one disconnected graph).
     """
-    adj = np.zeros((num_lanes, num_lanes), dtype=np.float32)
     p = np.concatenate([np.asarray(q, dtype=np.int64).reshape(-1, 2) for q in pairs])
-    adj[p[:, 0], p[:, 1]] = 1.0
-    adj[p[:, 1], p[:, 0]] = 1.0
+    dst = np.concatenate([p[:, 0], p[:, 1]])  # dst receives from src
+    src = np.concatenate([p[:, 1], p[:, 0]])
     hops = np.full(num_lanes, -1, dtype=np.int16)
     seen = np.asarray(sources, dtype=bool).copy()
     hops[seen] = 0
-    frontier, h = seen.astype(np.float32), 0
+    frontier, h = seen.copy(), 0
     while True:
-        new = (frontier @ adj > 0) & ~seen
+        open_ = ~np.take(seen, dst)
+        dst, src = dst[open_], src[open_]
+        new = np.zeros(num_lanes, dtype=bool)
+        new[dst[np.take(frontier, src)]] = True
         if not new.any():
             return hops
         h += 1
         hops[new] = h
         seen |= new
-        frontier = new.astype(np.float32)
+        frontier = new
 
 
 def d2i_labels(graph: LaneGraph) -> np.ndarray:

@@ -13,8 +13,8 @@ from ..shards import NUM_SCALES, V1_LAYOUT, ShardLayout, scenes_table
 from ..types import Av2City, City, CityMap, ForecastingSequence
 from .config import PreprocessConfig
 from .d2i import d2i_labels
-from .lane_graph import LaneGraph, build_lane_graph
-from .scene import SceneActors, normalise_scene
+from .lane_graph import LaneGraph, MapQuery, build_lane_graphs
+from .scene import SceneActors, normalise_scenes, scene_frame
 
 
 @dataclass(frozen=True)
@@ -36,13 +36,50 @@ class SceneRecord:
 def preprocess_scene(seq: ForecastingSequence, city_map: CityMap, cfg: PreprocessConfig,
                      with_future: bool) -> SceneRecord:
     """Normalise the scene, build its lane graph and d2i labels."""
-    actors = normalise_scene(seq, cfg, with_future)
-    graph = build_lane_graph(city_map, actors.orig, actors.theta, cfg)
-    return SceneRecord(seq_id=seq.seq_id, city=seq.city, orig=actors.orig, theta=actors.theta,
-                       actors=actors, graph=graph, d2i=d2i_labels(graph),
-                       scene_attrs=seq.scene_attrs,
-                       actor_attrs={k: np.take(v, actors.track_idcs)
-                                    for k, v in seq.track_attrs.items()})
+    return preprocess_scenes([seq], [city_map], cfg, with_future)[0]
+
+
+#: Scenes per vectorised pass: enough to amortise numpy's per-call cost, few enough that a
+#: pass's left/right candidate pairs (~8k per dense scene) stay in cache.
+CHUNK = 8
+
+
+def preprocess_scenes(seqs: Sequence[ForecastingSequence],
+                      city_maps: Sequence[CityMap | MapQuery],
+                      cfg: PreprocessConfig, with_future: bool,
+                      frames: Sequence[tuple[np.ndarray, float]] | None = None
+                      ) -> list[SceneRecord]:
+    """`preprocess_scene` of many sequences (scene i on map `city_maps[i]`, or its `MapQuery`,
+    which makes the lane query cheaper), in input order.
+
+    Scenes on the same map go through `normalise_scenes`, `build_lane_graphs` and `d2i_labels`
+    together, `CHUNK` at a time; the records equal `preprocess_scene`'s one by one. `frames`:
+    the sequences' `scene_frame`s if already known. Raises the first sequence's DataError.
+    """
+    if frames is None:
+        frames = [scene_frame(seq, cfg) for seq in seqs]
+    out: list[SceneRecord | None] = [None] * len(seqs)
+    by_map: dict[int, list[int]] = {}
+    for i, m in enumerate(city_maps):
+        by_map.setdefault(id(m), []).append(i)
+    for idx in by_map.values():
+        city_map = city_maps[idx[0]]
+        for lo in range(0, len(idx), CHUNK):
+            part = idx[lo:lo + CHUNK]
+            actors = normalise_scenes([seqs[i] for i in part], cfg, with_future,
+                                      [frames[i] for i in part])
+            graphs = build_lane_graphs(city_map, np.array([a.orig for a in actors]),
+                                       np.array([a.theta for a in actors]), cfg)
+            d2i = d2i_labels(graphs.graph)
+            nb = graphs.node_base
+            for k, (i, a, g) in enumerate(zip(part, actors, graphs.scenes(), strict=True)):
+                seq = seqs[i]
+                out[i] = SceneRecord(seq_id=seq.seq_id, city=seq.city, orig=a.orig,
+                                     theta=a.theta, actors=a, graph=g, d2i=d2i[nb[k]:nb[k + 1]],
+                                     scene_attrs=seq.scene_attrs,
+                                     actor_attrs={n: np.take(v, a.track_idcs)
+                                                  for n, v in seq.track_attrs.items()})
+    return out  # type: ignore[return-value]
 
 
 def record_arrays(rec: SceneRecord) -> dict[str, np.ndarray | None]:

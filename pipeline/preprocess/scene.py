@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from ssl_lanes.errors import DataError
 
+from ..arrays import exclusive_cumsum
 from ..constants import OBS_STEPS
 from ..types import ForecastingSequence
 from .config import PreprocessConfig
@@ -71,31 +73,67 @@ def _agent_heading_points(seq: ForecastingSequence, last: int = LAST_OBS
     return seq.xy[lo + at[0]], seq.xy[lo + at[1]]
 
 
+def scene_frame(seq: ForecastingSequence, cfg: PreprocessConfig) -> tuple[np.ndarray, float]:
+    """(orig, θ) of the sequence's scene frame, or DataError naming its source.
+
+    orig = AGENT at step 19; v = p18 − p19; θ = π − atan2(v_y, v_x); a stationary AGENT
+    (p18 = p19) gets θ = π. In general 19 is `cfg.obs_steps − 1`.
+    """
+    p18, p19 = _agent_heading_points(seq, cfg.obs_steps - 1)
+    theta = float(np.pi - np.arctan2(p18[1] - p19[1], p18[0] - p19[0]))
+    return np.array(p19, dtype=np.float64), theta
+
+
 def normalise_scene(seq: ForecastingSequence, cfg: PreprocessConfig,
                     with_future: bool) -> SceneActors:
     """Scene frame, kept actors, histories and (if `with_future`) futures of one sequence.
 
-    orig = AGENT at step 19; v = p18 − p19; θ = π − atan2(v_y, v_x). Actors kept: tracks with a
-    sample at step 19 whose scene position lies in `cfg.pred_range`, in track order. History = the
-    longest run of consecutive steps ending at 19. Rows at steps beyond the stored window (≥ 20
-    without future, ≥ 50 with) are ignored. A stationary AGENT (p18 = p19) gets θ = π.
+    Frame: `scene_frame`. Actors kept: tracks with a sample at step 19 whose scene position lies
+    in `cfg.pred_range`, in track order. History = the longest run of consecutive steps ending
+    at 19. Rows at steps beyond the stored window (≥ 20 without future, ≥ 50 with) are ignored.
     Step numbers are Argoverse v1's: in general 19 is `cfg.obs_steps − 1`, 20 `cfg.obs_steps`
     and 50 `cfg.obs_steps + cfg.future_steps` (Argoverse 2: 49, 50, 110).
     """
+    return normalise_scenes([seq], cfg, with_future)[0]
+
+
+def normalise_scenes(seqs: Sequence[ForecastingSequence], cfg: PreprocessConfig,
+                     with_future: bool,
+                     frames: Sequence[tuple[np.ndarray, float]] | None = None
+                     ) -> list[SceneActors]:
+    """`normalise_scene` of many sequences with the numpy work done once for all of them.
+
+    `frames`: their `scene_frame`s if already known. Raises the first sequence's DataError.
+    """
+    if frames is None:
+        frames = [scene_frame(seq, cfg) for seq in seqs]
+    n = len(seqs)
     obs_steps = cfg.obs_steps
     last = obs_steps - 1
-    p18, p19 = _agent_heading_points(seq, last)
-    orig = np.array(p19, dtype=np.float64)
-    theta = float(np.pi - np.arctan2(p18[1] - p19[1], p18[0] - p19[0]))
+    orig = np.array([f[0] for f in frames], dtype=np.float64).reshape(n, 2)
+    theta = np.array([f[1] for f in frames], dtype=np.float64)
     width = obs_steps + cfg.future_steps if with_future else obs_steps
 
-    tracks, steps, xy = seq.row_track, seq.row_step, seq.xy
+    num_tracks = np.array([seq.num_tracks for seq in seqs], dtype=np.int64)
+    num_rows = np.array([seq.row_track.size for seq in seqs], dtype=np.int64)
+    track_base = exclusive_cumsum(num_tracks)
+    row_scene = np.repeat(np.arange(n), num_rows)
+    tracks = (np.concatenate([seq.row_track for seq in seqs]).astype(np.int64)
+              + np.take(track_base, row_scene)) if n else np.zeros(0, dtype=np.int64)
+    steps = np.concatenate([seq.row_step for seq in seqs]) if n else np.zeros(0, np.int16)
+    xy = np.concatenate([seq.xy for seq in seqs]) if n else np.zeros((0, 2))
     inside = steps < width
     if not inside.all():
-        tracks, steps, xy = tracks[inside], steps[inside], xy[inside]
-    pos = np.zeros((seq.num_tracks, width, 2))
-    valid = np.zeros((seq.num_tracks, width), dtype=bool)
-    pos[tracks, steps] = to_scene(xy, orig, theta)
+        tracks, steps, xy, row_scene = tracks[inside], steps[inside], xy[inside], row_scene[inside]
+    # to_scene with each row's own frame: (x + iy − o)·e^{iθ}
+    o = np.ascontiguousarray(orig).view(np.complex128)[:, 0]
+    rot = np.empty(n, dtype=np.complex128)
+    rot.real, rot.imag = np.cos(theta), np.sin(theta)
+    z = np.ascontiguousarray(xy).view(np.complex128)[:, 0]
+    pos = np.zeros((int(num_tracks.sum()), width, 2))
+    valid = np.zeros((int(num_tracks.sum()), width), dtype=bool)
+    pos[tracks, steps] = ((z - np.take(o, row_scene)) * np.take(rot, row_scene)
+                          )[:, None].view(np.float64)
     valid[tracks, steps] = True
 
     x_min, x_max, y_min, y_max = cfg.pred_range
@@ -117,9 +155,18 @@ def normalise_scene(seq: ForecastingSequence, cfg: PreprocessConfig,
     if with_future:
         future_valid = np.ascontiguousarray(valid[:, obs_steps:])
         future = pos[:, obs_steps:].astype(np.float32)
-    return SceneActors(
-        orig=orig, theta=theta, track_idcs=idx.astype(np.int32),
-        object_types=np.take(seq.object_types, idx).astype(np.int8),
-        feats=feats, ctrs=pos[:, last].astype(np.float32),
-        future=future, future_valid=future_valid,
-    )
+    types = np.concatenate([seq.object_types for seq in seqs]) if n else np.zeros(0, np.int8)
+    object_types = np.take(types, idx).astype(np.int8)
+    ctrs = pos[:, last].astype(np.float32)
+    cut = np.searchsorted(idx, np.append(track_base, num_tracks.sum()))
+    local = (idx - np.repeat(track_base, np.diff(cut))).astype(np.int32)
+    out = []
+    for s in range(n):
+        a, b = int(cut[s]), int(cut[s + 1])
+        out.append(SceneActors(
+            orig=orig[s], theta=frames[s][1], track_idcs=local[a:b],
+            object_types=object_types[a:b], feats=feats[a:b], ctrs=ctrs[a:b],
+            future=None if future is None else future[a:b],
+            future_valid=None if future_valid is None else future_valid[a:b],
+        ))
+    return out
