@@ -166,17 +166,22 @@ _ENCODING = _encoding(ARRAY_COLUMNS)
 
 def _list_array(chunks: Sequence[np.ndarray | None], value_type: pa.DataType,
                 planar: bool = False) -> pa.Array:
-    """A list<value_type> array from per-scene arrays (flattened), None → null."""
-    if planar:
-        chunks = [None if c is None else np.ascontiguousarray(c.T) for c in chunks]
-    lengths = np.array([0 if c is None else c.size for c in chunks], dtype=np.int64)
+    """A list<value_type> array from per-scene arrays (flattened), None → null.
+
+    One concatenation per column: planar (E, 2) chunks contribute their two columns in turn.
+    """
+    present = [c for c in chunks if c is not None]
+    lengths = np.fromiter((0 if c is None else c.size for c in chunks), np.int64, len(chunks))
     offsets = np.zeros(len(chunks) + 1, dtype=np.int32)
     np.cumsum(lengths, out=offsets[1:])
-    present = [c.reshape(-1) for c in chunks if c is not None]
+    if planar:
+        pieces = [x for c in present for x in (c[:, 0], c[:, 1])]
+    else:
+        pieces = [c.reshape(-1) for c in present]
     dtype = value_type.to_pandas_dtype()
-    values = np.concatenate(present).astype(dtype, copy=False) if present else np.zeros(0, dtype)
+    values = np.concatenate(pieces).astype(dtype, copy=False) if pieces else np.zeros(0, dtype)
     mask = None
-    if any(c is None for c in chunks):
+    if len(present) < len(chunks):
         mask = pa.array([c is None for c in chunks], type=pa.bool_())
     return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values, type=value_type),
                                     mask=mask)
