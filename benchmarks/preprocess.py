@@ -45,7 +45,9 @@ def main() -> None:
             print(f"run {r + 1}: {rep.scenes} scenes, {m['scenes_per_s']:.0f} scenes/s/core "
                   f"(wall), {1e3 / per_scene:.0f} scenes/s/core (parse+compute+write), "
                   f"{m['bytes_per_scene'] / 1e3:.1f} KB/scene; ms/scene "
-                  + ", ".join(f"{k} {v:.2f}" for k, v in m["ms_per_scene_by_phase"].items()))
+                  + ", ".join(f"{k} {v:.2f}" for k, v in m["ms_per_scene_by_phase"].items())
+                  + f"; apart: map parse {m['map_parse_seconds']:.2f} s, "
+                  f"start-up {m['startup_seconds']:.2f} s")
     finally:
         shutil.rmtree(out, ignore_errors=True)
 

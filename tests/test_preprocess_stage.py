@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import pickle
 import shutil
@@ -19,6 +20,7 @@ import pytest
 from ssl_lanes.cli import main
 from ssl_lanes.errors import DataError
 from ssl_lanes.params import PreprocessParams
+from ssl_lanes.pipeline.argoverse import map_files
 from ssl_lanes.pipeline.argoverse.dataset import ArgoverseDataset
 from ssl_lanes.pipeline.preprocess.config import PreprocessConfig
 from ssl_lanes.pipeline.preprocess.record import preprocess_scene, record_arrays
@@ -67,6 +69,31 @@ def test_same_inputs_give_identical_bytes_for_any_worker_count(root: Path, tmp_p
     assert a == b
     meta = pq.ParquetFile(tmp_path / "a/train/part-00000.parquet")
     assert meta.metadata.num_row_groups == 2  # 16 scenes / 8 per row group
+
+
+def test_map_parsing_is_reported_apart_from_the_per_scene_phases(
+        root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A slow map parse lands in map_parse_seconds, not in compute; report.json has no time."""
+    delay = 0.4
+
+    def slow_build(*args: object, **kw: object) -> object:
+        time.sleep(delay)
+        return build(*args, **kw)
+
+    build = map_files.build_city_map
+    monkeypatch.setattr(map_files, "build_city_map", slow_build)
+    map_files.clear_map_cache()
+    try:
+        report = preprocess_split(root, "val", params(tmp_path), workers=1, progress=False)
+    finally:
+        map_files.clear_map_cache()
+    cities = {s.city for s in ArgoverseDataset(root).iter_sequences("val")}
+    m = report.metrics()
+    assert m["map_parse_seconds"] >= delay * len(cities) and m["startup_seconds"] >= 0
+    assert report.phase_seconds["compute"] < delay
+    assert m["ms_per_scene_by_phase"]["compute"] < 1e3 * delay / report.scenes
+    saved = json.loads((tmp_path / "val/report.json").read_text())
+    assert set(saved) == {"split", "scenes", "shards", "skipped"}
 
 
 def test_test_split_has_no_future(root: Path, tmp_path: Path) -> None:

@@ -9,7 +9,10 @@ parse maps once each (cached), parse `row_group_size` CSVs per pyarrow call, and
 groups into their shard file. The split folder is built under a temporary name and swapped in
 at the end (`ssl_lanes.files.atomic_folder`): the path holds the complete old or the complete new
 split at every instant, a killed run leaves no partial output, a re-run writes identical bytes,
-and a second run into the same output exits with one line naming the first.
+and a second run into the same output exits with one line naming the first. The report's
+per-scene phases (parse, compute, write) leave out each worker's one-time costs, reported apart:
+city-map loading (`map_parse_seconds`) and library start-up (`startup_seconds`). Scenes of one
+map are computed together (`record.preprocess_scenes`).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from itertools import islice
 from multiprocessing.pool import AsyncResult
 from pathlib import Path
 
+import pyarrow as pa
 from tqdm import tqdm
 
 from ssl_lanes.errors import DataError
@@ -34,9 +38,11 @@ from ssl_lanes.params import PreprocessParams
 
 from ..datasets import DatasetAdapter, open_dataset
 from ..shards import ShardLayout, ShardWriter
-from ..types import Split
+from ..types import CityMap, ForecastingSequence, Split
 from .config import PreprocessConfig
-from .record import preprocess_scene, records_table
+from .lane_graph import MapQuery
+from .record import preprocess_scenes, records_table
+from .scene import scene_frame
 
 REPORT_FILE = "report.json"
 PHASES = ("parse", "compute", "write")
@@ -63,6 +69,8 @@ class ShardResult:
     scenes: int = 0
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (source, reason)
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
+    map_seconds: float = 0.0  # loading the shard's city maps: a parse on a process's first use
+    startup_seconds: float = 0.0  # one-time library loading (`_startup`)
 
 
 @dataclass(frozen=True)
@@ -74,40 +82,63 @@ class _Job:
     data_format: str = "argoverse1"  # resolved (never auto)
 
 
+def _startup() -> float:
+    """Seconds of one-time library loading that would otherwise land in the first row group's
+    parse: pyarrow imports pandas (if installed) on its first `to_numpy` (~0.25 s here)."""
+    t = time.perf_counter()
+    pa.array([0.0]).to_numpy()
+    return time.perf_counter() - t
+
+
 def _process_shard(job: _Job, index: int, files: list) -> ShardResult:
     dataset = open_dataset(Path(job.root), job.data_format)
     cfg = preprocess_config(job.params, dataset)
     layout = shard_layout(dataset)
     with_future = job.split != Split.TEST.value
-    res = ShardResult(index)
+    res = ShardResult(index, startup_seconds=_startup())
+    city_maps: dict[object, MapQuery] = {}
+
+    def scene_map(seq: ForecastingSequence) -> CityMap | MapQuery:
+        # A map error (MapError) is the city's, not this sequence's: it fails the stage even
+        # under on_error: skip, so the map is loaded outside the skip handler.
+        if seq.city_map is not None:  # the scene's own map (Argoverse 2), parsed with it
+            return dataset.scene_map(seq)
+        if seq.city not in city_maps:  # a city's map: parsed on a process's first use
+            t = time.perf_counter()
+            city_maps[seq.city] = MapQuery.of(dataset.scene_map(seq))
+            res.map_seconds += time.perf_counter() - t
+        return city_maps[seq.city]
+
     writer = ShardWriter(Path(job.out) / f"part-{index:05d}.parquet", layout=layout)
     try:
         for lo in range(0, len(files), job.params.row_group_size):
             t0 = time.perf_counter()
             parsed = dataset.parse_batch(files[lo:lo + job.params.row_group_size], job.split)
-            t1 = time.perf_counter()
-            records, track_ids = [], []
-            for item in parsed:
-                # A map error (MapError) is the city's, not this sequence's: it fails the stage
-                # even under on_error: skip, so the map is loaded outside the skip handler.
-                city_map = None if isinstance(item, DataError) else dataset.scene_map(item)
+            t1, map_s = time.perf_counter(), res.map_seconds
+            good, frames, maps = [], [], []
+            for item in parsed:  # errors in file order, as a scene-by-scene loop meets them
+                m = None if isinstance(item, DataError) else scene_map(item)
                 try:
                     if isinstance(item, DataError):
                         raise item
-                    rec = preprocess_scene(item, city_map, cfg, with_future)
+                    frames.append(scene_frame(item, cfg))
                 except DataError as err:
                     if job.params.on_error == "fail":
                         raise
                     res.skipped.append((err.path, err.problem))
                     continue
-                records.append(rec)
-                track_ids.append([item.track_ids[t] for t in rec.actors.track_idcs])
+                good.append(item)
+                maps.append(m)
+            records = preprocess_scenes(good, maps, cfg, with_future, frames)
+            track_ids = [[seq.track_ids[t] for t in rec.actors.track_idcs.tolist()]
+                         for seq, rec in zip(good, records, strict=True)]
             t2 = time.perf_counter()
             if records:
                 writer.write(records_table(records, track_ids, layout))
             res.scenes += len(records)
             t3 = time.perf_counter()
-            for phase, dt in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2), strict=True):
+            compute = t2 - t1 - (res.map_seconds - map_s)
+            for phase, dt in zip(PHASES, (t1 - t0, compute, t3 - t2), strict=True):
                 res.seconds[phase] += dt
     except BaseException:
         writer.abort()
@@ -145,6 +176,10 @@ class SplitReport:
     seconds: float
     phase_seconds: dict[str, float]
     shard_bytes: int
+    #: One-time costs, apart from the per-scene phases (they would swamp a small split's ms per
+    #: scene): each worker parses a city's map once (~1 s for a dense city), and loads libraries.
+    map_parse_seconds: float = 0.0
+    startup_seconds: float = 0.0
 
     def deterministic(self) -> dict:
         """The part of the report that goes into the (byte-identical) output folder."""
@@ -155,6 +190,8 @@ class SplitReport:
         n = max(self.scenes, 1)
         return {"scenes": self.scenes, "skipped": len(self.skipped), "seconds": self.seconds,
                 "scenes_per_s": round(self.scenes / max(self.seconds, 1e-9), 1),
+                "map_parse_seconds": self.map_parse_seconds,
+                "startup_seconds": self.startup_seconds,
                 "bytes_per_scene": round(self.shard_bytes / n, 1),
                 "ms_per_scene_by_phase": {k: round(1e3 * v / n, 3)
                                           for k, v in self.phase_seconds.items()}}
@@ -210,6 +247,8 @@ def _preprocess_into(tmp: Path, dataset: DatasetAdapter, split: str, params: Pre
         skipped=[s for r in results for s in r.skipped],
         seconds=round(time.perf_counter() - start, 3), phase_seconds=phase,
         shard_bytes=sum(p.stat().st_size for p in tmp.glob("part-*.parquet")),
+        map_parse_seconds=round(sum(r.map_seconds for r in results), 3),
+        startup_seconds=round(sum(r.startup_seconds for r in results), 3),
     )
     (tmp / REPORT_FILE).write_text(json.dumps(report.deterministic(), indent=2) + "\n")
     return report
