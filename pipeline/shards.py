@@ -20,7 +20,6 @@ version 1 before layouts existed; any other layout writes `ssl_lanes.obs_steps` 
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -30,6 +29,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ssl_lanes.errors import DataError
+from ssl_lanes.files import AtomicFile
 
 SCHEMA_VERSION = "1"
 NUM_SCALES = 6  # stored dilation scales; PreprocessConfig.num_scales must match
@@ -217,15 +217,16 @@ def scenes_table(scalars: Mapping[str, Sequence], arrays: Sequence[Mapping[str, 
 
 
 class ShardWriter:
-    """Streams row groups into `path` under a temporary name; `close()` renames it into place."""
+    """Streams row groups into `path` under a temporary name (`ssl_lanes.files.AtomicFile`);
+    `close()` renames it into place, `abort()` removes it."""
 
     def __init__(self, path: str | Path, compression_level: int = 3,
                  layout: ShardLayout = V1_LAYOUT) -> None:
         self.path = Path(path)
-        self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        self._file = AtomicFile(self.path)
         v1 = layout == V1_LAYOUT
         self._writer = pq.ParquetWriter(
-            self.tmp, SCHEMA if v1 else layout.schema(), compression="zstd",
+            self._file.file, SCHEMA if v1 else layout.schema(), compression="zstd",
             compression_level=compression_level,
             use_dictionary=False, write_statistics=["seq_id", "city", "theta"],
             column_encoding=_ENCODING if v1 else _encoding(layout.array_columns),
@@ -238,11 +239,11 @@ class ShardWriter:
 
     def close(self) -> None:
         self._writer.close()
-        os.replace(self.tmp, self.path)
+        self._file.commit()
 
     def abort(self) -> None:
         self._writer.close()
-        self.tmp.unlink(missing_ok=True)
+        self._file.abort()
 
 
 @dataclass(frozen=True)

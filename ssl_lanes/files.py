@@ -41,11 +41,36 @@ from .errors import OutputBusy
 FAILPOINT_ENV = "SSL_LANES_FAILPOINT"
 
 
+def temp_path(path: Path) -> Path:
+    """A fresh temp name beside `path` (`.NAME.PID.HEX.tmp`, which `remove_debris` knows)."""
+    return path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
+
+
+class AtomicFile:
+    """A file written over many calls (a streaming writer), then renamed onto `path` by
+    `commit()` or removed by `abort()`; until then `path` keeps its old content, if any."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = temp_path(self.path)
+        self.file: BinaryIO = open(self.tmp, "xb")  # noqa: SIM115 - closed by commit / abort
+
+    def commit(self) -> Path:
+        self.file.close()
+        os.replace(self.tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        self.file.close()
+        self.tmp.unlink(missing_ok=True)
+
+
 def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
     """Call `write(binary_file)` on a temp file beside `path`, then rename it onto `path`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
+    tmp = temp_path(path)
     try:
         with open(tmp, "xb") as f:  # unlike mkstemp, honours the umask (no 0600 files)
             write(f)

@@ -332,3 +332,23 @@ def test_train_killed_at_random_moments(root: Path, tmp_path: Path) -> None:
     want, got = load_model(tmp_path / "straight" / "model.pt"), load_model(out / "model.pt")
     for (name, a), b in zip(want.state_dict().items(), got.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
+
+
+def test_atomic_file_streams_then_commits_or_aborts(tmp_path: Path) -> None:
+    """The streaming writers' helper (shards): the target keeps its old bytes until commit, an
+    abort leaves nothing, and a killed writer's temp is debris the next writer removes."""
+    target = tmp_path / "part-00000.parquet"
+    target.write_bytes(b"old")
+    f = atomic.AtomicFile(target)
+    f.file.write(b"new, ")
+    f.file.write(b"in parts")
+    assert target.read_bytes() == b"old" and f.tmp.parent == tmp_path
+    assert f.commit() == target and target.read_bytes() == b"new, in parts"
+    g = atomic.AtomicFile(target)
+    g.file.write(b"half")
+    g.abort()
+    assert target.read_bytes() == b"new, in parts" and debris(target) == []
+    dead = tmp_path / f".part-00000.parquet.{_dead_pid()}.{'a' * 32}.tmp"
+    dead.write_bytes(b"killed mid-write")
+    remove_debris(target)
+    assert debris(target) == []
