@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
@@ -539,3 +540,18 @@ def reference_forward(model: SSLLanesNet, batch: SceneBatch) -> dict[str, Tensor
     rows = torch.arange(len(order)).view(-1, 1).repeat(1, m).view(-1)
     reg = reg[rows, order.view(-1)].view(cls.shape[0], m, -1, 2)
     return {"reg": reg, "cls": cls, "actor_feat": actors, "node_feat": nodes}
+
+
+def synthetic_shards(root: Path, shards: Path, seed: int, counts: dict[str, int],
+                     splits: tuple[str, ...] = ("train", "val"), **preprocess: object) -> Path:
+    """A tiny synthetic Argoverse v1 root at `root` and its shards for `splits` under `shards`
+    (one process each; `preprocess` overrides PreprocessParams fields). Returns `shards`."""
+    from ssl_lanes.params import PreprocessParams
+    from ssl_lanes.pipeline.preprocess.stage import preprocess_split
+    from ssl_lanes.pipeline.synth.dataset import generate_dataset
+
+    generate_dataset(root, profile="tiny", seed=seed, counts=counts, workers=1)
+    params = PreprocessParams(out=str(shards), **preprocess)
+    for split in splits:
+        preprocess_split(root, split, params, workers=1, progress=False)
+    return shards

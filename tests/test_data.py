@@ -10,12 +10,11 @@ import pytest
 import torch
 
 from ssl_lanes.errors import ConfigError, DataError
-from ssl_lanes.params import EvaluateParams, ManeuverLabelsParams, PreprocessParams, TrainParams
+from ssl_lanes.params import EvaluateParams, ManeuverLabelsParams, TrainParams
 from ssl_lanes.pipeline.maneuvers.labels import read_labels
 from ssl_lanes.pipeline.maneuvers.stage import run_maneuvers
-from ssl_lanes.pipeline.preprocess.stage import preprocess_split
 from ssl_lanes.pipeline.shards import iter_scenes
-from ssl_lanes.pipeline.synth.dataset import generate_dataset
+from ssl_lanes.testing import synthetic_shards
 from ssl_lanes.train.batch import SceneBatch, collate, scene_to_world
 from ssl_lanes.train.data import (
     DIFFICULT,
@@ -35,12 +34,8 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """shards/{train,val,test}: 48 / 12 / 6 scenes, 16 per shard, 8 per row group; labels/."""
     base = tmp_path_factory.mktemp("data")
     root, shards = base / "root", base / "shards"
-    generate_dataset(root, profile="tiny", seed=1, counts={"train": 48, "val": 12, "test": 6},
-                     workers=1)
-    for split in ("train", "val", "test"):
-        preprocess_split(root, split, PreprocessParams(out=str(shards), shard_size=16,
-                                                       row_group_size=8), workers=1,
-                         progress=False)
+    synthetic_shards(root, shards, seed=1, counts={"train": 48, "val": 12, "test": 6},
+                     splits=("train", "val", "test"), shard_size=16, row_group_size=8)
     run_maneuvers(shards, base / "labels", root,
                   params=ManeuverLabelsParams(figure=False, n_init=2), progress=False)
     return base

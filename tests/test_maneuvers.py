@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from ssl_lanes.errors import ConfigError, DataError
-from ssl_lanes.params import ManeuverLabelsParams, PreprocessParams
+from ssl_lanes.params import ManeuverLabelsParams
 from ssl_lanes.pipeline.maneuvers.fit import (
     ManeuverModel,
     endpoint_groups,
@@ -34,10 +34,9 @@ from ssl_lanes.pipeline.maneuvers.stage import (
     read_ground_truth,
     run_maneuvers,
 )
-from ssl_lanes.pipeline.preprocess.stage import preprocess_split
 from ssl_lanes.pipeline.shards import ShardRows, iter_scenes
-from ssl_lanes.pipeline.synth.dataset import generate_dataset
 from ssl_lanes.pipeline.types import Maneuver
+from ssl_lanes.testing import synthetic_shards
 
 M = Maneuver
 OUTS = ("centres.json", "fit_report.json", "train.parquet", "val.parquet", "test.parquet")
@@ -385,11 +384,8 @@ def test_agent_futures_pick_the_agent_and_a_robust_end_heading() -> None:
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     base = tmp_path_factory.mktemp("maneuvers")
     root, shards = base / "root", base / "shards"
-    generate_dataset(root, profile="tiny", seed=3, counts={"train": 60, "val": 30, "test": 10},
-                     workers=1)
-    for split in ("train", "val", "test"):
-        preprocess_split(root, split, PreprocessParams(out=str(shards)), workers=1,
-                         progress=False)
+    synthetic_shards(root, shards, seed=3, counts={"train": 60, "val": 30, "test": 10},
+                     splits=("train", "val", "test"))
     return root, shards
 
 

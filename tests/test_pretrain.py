@@ -12,12 +12,10 @@ from ssl_lanes.params import (
     MaskParams,
     ModelParams,
     Params,
-    PreprocessParams,
     PretrainParams,
     TrainParams,
 )
-from ssl_lanes.pipeline.preprocess.stage import preprocess_split
-from ssl_lanes.pipeline.synth.dataset import generate_dataset
+from ssl_lanes.testing import synthetic_shards
 from ssl_lanes.train.model import SSLLanesNet
 from ssl_lanes.train.predict import export_model, read_model_file
 from ssl_lanes.train.pretrain import pretrain_params, run_pretraining
@@ -71,12 +69,8 @@ def test_init_map_encoder_refuses_placeholders_and_misfits(tmp_path: Path) -> No
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
     base = tmp_path_factory.mktemp("pretrain")
-    generate_dataset(base / "root", profile="tiny", seed=2,
-                     counts={"train": 16, "val": 4, "test": 2}, workers=1)
-    for split in ("train", "val"):
-        preprocess_split(base / "root", split, PreprocessParams(out=str(base / "shards")),
-                         workers=1, progress=False)
-    return base / "shards"
+    return synthetic_shards(base / "root", base / "shards", seed=2,
+                            counts={"train": 16, "val": 4, "test": 2})
 
 
 @pytest.mark.slow  # pretraining then training: ~26 s on 2 cores

@@ -15,9 +15,8 @@ import pytest
 import torch
 import yaml
 
-from ssl_lanes.params import Params, PreprocessParams, TrainParams
-from ssl_lanes.pipeline.preprocess.stage import preprocess_split
-from ssl_lanes.pipeline.synth.dataset import generate_dataset
+from ssl_lanes.params import Params, TrainParams
+from ssl_lanes.testing import synthetic_shards
 from ssl_lanes.train.predict import load_model
 from ssl_lanes.train.trainer import run_training
 
@@ -26,13 +25,8 @@ pytestmark = pytest.mark.slow
 
 
 def build(root: Path, train: int, val: int) -> Path:
-    generate_dataset(root / "raw", profile="tiny", seed=11,
-                     counts={"train": train, "val": val, "test": 2}, workers=1)
-    shards = root / "shards"
-    for split in ("train", "val"):
-        preprocess_split(root / "raw", split, PreprocessParams(out=str(shards)), workers=1,
-                         progress=False)
-    return shards
+    return synthetic_shards(root / "raw", root / "shards", seed=11,
+                            counts={"train": train, "val": val, "test": 2})
 
 
 @pytest.fixture(scope="module")

@@ -24,9 +24,8 @@ import yaml
 
 import ssl_lanes.train.trainer as trainer
 from ssl_lanes import cli
-from ssl_lanes.params import EvaluateParams, Params, PreprocessParams, TrainParams
-from ssl_lanes.pipeline.preprocess.stage import preprocess_split
-from ssl_lanes.pipeline.synth.dataset import generate_dataset
+from ssl_lanes.params import EvaluateParams, Params, TrainParams
+from ssl_lanes.testing import synthetic_shards
 from ssl_lanes.train.predict import load_model
 from ssl_lanes.train.trainer import TrainingDiverged, fingerprint, run_training
 
@@ -36,12 +35,8 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("reliability")
-    generate_dataset(root / "raw", profile="tiny", seed=5,
-                     counts={"train": 16, "val": 4, "test": 2}, workers=1)
-    for split in ("train", "val"):
-        preprocess_split(root / "raw", split, PreprocessParams(out=str(root / "shards")),
-                         workers=1, progress=False)
-    return root / "shards"
+    return synthetic_shards(root / "raw", root / "shards", seed=5,
+                            counts={"train": 16, "val": 4, "test": 2})
 
 
 def params(out: Path, pretext: str = "mask", evaluate: EvaluateParams | None = None,
