@@ -68,9 +68,10 @@ def read_csv(text: str) -> list[dict[str, str]]:
 
 
 def test_every_table_the_paper_has_is_specified() -> None:
-    assert {s.name for s in SPECS} == {"pretext", "masking", "d2i", "analysis", "combined"}
+    """The paper's four tables plus ours: combined tasks and the pretext-choice (`fixes`) rows."""
     counts = {s.name: len(s.rows) for s in SPECS}
-    assert counts == {"pretext": 6, "masking": 4, "d2i": 2, "analysis": 24, "combined": 5}
+    assert counts == {"pretext": 6, "masking": 4, "d2i": 2, "analysis": 24, "combined": 5,
+                      "fixes": 5}
 
 
 @pytest.mark.parametrize("spec,row", [(s, r) for s in SPECS for r in s.rows],
