@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 
-from .errors import SSLLanesError
+from .errors import ConfigError, SSLLanesError
 from .files import atomic_write_json
 from .params import Device, Params, SynthFormat, SynthProfileName, load_params
 
@@ -130,8 +130,16 @@ def _cmd_table(args: argparse.Namespace, params: Params) -> int:
     spec = tables.find_spec(args.name, args.tables)
     if args.table_command == "run":
         return tables.run_table(spec, args.seeds, args.set or [], args.jobs)
+    if args.format == "png" and not args.output:
+        raise ConfigError("table show --format png needs -o FILE.png")
     doc = (tables.read_exp_show_file(args.from_json) if args.from_json is not None else
            tables.dvc_exp_show(rev=args.rev))
+    if args.format == "png":
+        from .files import atomic_write_bytes
+        from .table_plot import render_png
+
+        atomic_write_bytes(args.output, render_png(tables.table_result(spec, doc, args.seeds)))
+        return 0
     text = tables.render_table(spec, doc, args.format, args.seeds)
     if args.output:
         from .files import atomic_write_bytes
@@ -229,7 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="param override applied to every row (repeatable)")
     trun.add_argument("--jobs", type=int, default=1,
                       help="experiments at a time (> 1: through the DVC queue)")
-    tshow.add_argument("--format", choices=["md", "csv"], default="md")
+    tshow.add_argument("--format", choices=["md", "csv", "png"], default="md",
+                       help="png: a forest plot of the paired differences (needs -o)")
     tshow.add_argument("--seeds", type=int, help="expect train.seed 0..N-1 (default: seen)")
     tshow.add_argument("--rev", help="the experiments of this commit (default: HEAD's)")
     tshow.add_argument("--from-json", help="a saved `dvc exp show --json` document")

@@ -365,6 +365,7 @@ class Cell:
     summary: Summary | None
     paper: float | None
     delta: Delta | None
+    values: dict[int, float] = field(default_factory=dict)  # per seed (MR in percent)
 
 
 @dataclass(frozen=True)
@@ -464,7 +465,7 @@ def table_result(spec: TableSpec, doc: Any, seeds: int | None = None) -> TableRe
             vals = values[r.name][m]
             summary = summarize([vals[s] for s in sorted(vals)]) if vals else None
             delta = paired_delta(vals, values[ref][m]) if ref else None
-            cells[m] = Cell(summary, r.paper.get(m), delta)
+            cells[m] = Cell(summary, r.paper.get(m), delta, dict(sorted(vals.items())))
         rows.append(RenderedRow(row=r, reference=ref, seeds=tuple(sorted(good[r.name])),
                                 missing=tuple(s for s in expected if s not in good[r.name]),
                                 stale=stale[r.name], cells=cells))

@@ -446,3 +446,42 @@ def test_parallel_run_through_the_dvc_queue(table_project: tuple[Path, str, floa
     doc = json.loads(_run(path, sys.executable, "-m", "dvc", "exp", "show", "--json"))
     metrics = fixture_metrics([e for e in doc if e.get("rev") != "workspace"])
     assert metrics["d2i-regression-s0"] == metrics["pretext-d2i-s0"]
+
+
+def test_forest_plot_draws_the_paired_differences(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """Each panel's per-seed ticks, interval and mean equal differences computed from the JSON."""
+    from ssl_lanes import table_plot
+
+    doc = fixture_doc()
+    spec = tables.find_spec("pretext", REPO / "tables")
+    metrics = fixture_metrics(doc)
+    fig = table_plot.forest_figure(tables.table_result(spec, doc))
+    compared = [r for r in spec.rows if r.name != "baseline-terminal"]
+    for ax, m in zip(fig.axes, spec.metrics, strict=True):
+        scale = 100.0 if m.startswith("MR_") else 1.0
+        lines = ax.get_lines()[:-1]  # the last one is the zero line
+        assert len(lines) == 3 * len(compared)
+        for i, row in enumerate(compared):
+            diffs = [scale * (metrics[f"pretext-{row.name}-s{s}"][m]
+                              - metrics[f"pretext-baseline-terminal-s{s}"][m]) for s in (0, 1)]
+            ticks, bar, dot = lines[3 * i: 3 * i + 3]
+            assert list(ticks.get_xdata()) == pytest.approx(diffs, rel=1e-9, abs=1e-12)
+            mean = statistics.fmean(diffs)
+            half = stats.t.ppf(0.975, 1) * statistics.stdev(diffs) / math.sqrt(2)
+            assert list(bar.get_xdata()) == pytest.approx([mean - half, mean + half], abs=1e-9)
+            assert list(dot.get_xdata()) == pytest.approx([mean], abs=1e-12)
+            assert set(ticks.get_ydata()) == set(bar.get_ydata()) == set(dot.get_ydata())
+    assert [t.get_text() for t in fig.axes[0].get_yticklabels()] == [
+        f"{r.name} − baseline-terminal" for r in compared]
+
+    out = tmp_path / "pretext.png"
+    argv = ["table", "--tables", str(REPO / "tables"), "show", "pretext", "--from-json",
+            str(FIXTURE), "--format", "png"]
+    assert main([*argv, "-o", str(out)]) == 0
+    png = out.read_bytes()
+    assert png.startswith(b"\x89PNG\r\n\x1a\n")
+    assert main([*argv, "-o", str(tmp_path / "again.png")]) == 0
+    assert (tmp_path / "again.png").read_bytes() == png
+    assert main(argv) == 2
+    assert capsys.readouterr().err.strip().count("\n") == 0
