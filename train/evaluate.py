@@ -168,7 +168,7 @@ def evaluate(model: SSLLanesNet, data: Iterable[SceneBatch | dict], params: Eval
     values: dict[str, list[np.ndarray]] = {}
     cities: list[str] = []
     maneuvers: list[np.ndarray] = []
-    excluded = [0]
+    excluded: list[int] = []  # scenes per batch without a complete AGENT future
     fig_scenes: list[dict] = []
     fig_fc: list[Forecasts] = []
 
@@ -190,7 +190,7 @@ def evaluate(model: SSLLanesNet, data: Iterable[SceneBatch | dict], params: Eval
                 writer.write_table(forecasts_table(fc, gt, gt_valid), row_group_size=len(fc))
 
                 full = gt_valid.all(1)
-                excluded[0] += int((~full).sum())
+                excluded.append(int((~full).sum()))
                 if batch.city is not None:
                     cities.extend(c for c, f in zip(batch.city, full.tolist(), strict=True) if f)
                 if batch.maneuver is not None:
@@ -222,7 +222,7 @@ def evaluate(model: SSLLanesNet, data: Iterable[SceneBatch | dict], params: Eval
     metrics: dict[str, float | int] = {k: float(np.concatenate(v).mean())
                                        for k, v in values.items()}
     metrics.update(param_count=inference_param_count(model), num_scenes=num_scenes,
-                   num_scenes_excluded=excluded[0])
+                   num_scenes_excluded=sum(excluded))
     per_scene = {f"{m}_{ks[-1]}": np.concatenate(values[f"{m}_{ks[-1]}"])
                  for m in BREAKDOWN_METRICS}
     if len(cities) == num_scenes:
