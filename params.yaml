@@ -143,7 +143,7 @@ train:
   num_workers: 1
   rotation: none        # none | random | discrete12
   fraction: 1.0         # exactly this fraction of train, one subset by seq id for every seed
-  city: null            # MIA | PIT: this city in full + other_city_fraction of the other
+  city: null            # MIA | PIT (AV2: austin, miami, ...): in full + other_city_fraction of the others
   other_city_fraction: 0.2
   maneuver_balance: none  # none | straight2x (maintain speed 2x each other class)
   checkpoint_every: 100
@@ -161,5 +161,5 @@ evaluate:
   noise_prob: 0.25
   figure_scenes: 4
   seed: 0
-  city: null            # MIA | PIT: score this city's validation scenes only
+  city: null            # MIA | PIT (AV2: austin, miami, ...): score this city's val scenes only
   subset: all           # all | difficult (turns, lane changes) | difficult_truth (synthetic truth)

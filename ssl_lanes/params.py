@@ -34,7 +34,9 @@ OnError = Literal["fail", "skip"]
 #: Scene rotation during training: none, uniform random, or the paper's 12 × 30°.
 Rotation = Literal["none", "random", "discrete12"]
 Device = Literal["auto", "cpu", "cuda"]
-CityName = Literal["MIA", "PIT"]
+#: City codes as shards store them: Argoverse v1's two, then Argoverse 2's six (its `city` column).
+CityName = Literal["MIA", "PIT", "austin", "dearborn", "miami", "palo-alto", "pittsburgh",
+                   "washington-dc"]
 #: Lane masking: ⌊ratio · n⌋ nodes of every lane, or of every scene whatever their lane.
 MaskMode = Literal["lane", "random"]
 #: Units of the reconstructed centres: scene-frame metres / 100, or metres (the literal rule).
@@ -248,8 +250,8 @@ class TrainParams:
     #: Train on exactly this fraction of the train split: one fixed subset chosen by seq id,
     #: the same for every seed (the paper's "25 % of train" is 0.25).
     fraction: float = 1.0
-    #: New-domain training: every scene of this city plus `other_city_fraction` of the other
-    #: (the paper: 100 % PIT + 20 % MIA); None = both cities in full.
+    #: New-domain training: every scene of this city plus `other_city_fraction` of the others
+    #: (the paper: 100 % PIT + 20 % MIA); None = every city in full.
     city: CityName | None = None
     other_city_fraction: float = 0.2
     #: straight2x: maintain-speed scenes twice as frequent as each other maneuver class (the

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import typing
 from dataclasses import fields
 from pathlib import Path
 
@@ -10,7 +11,13 @@ import pytest
 import torch
 
 from ssl_lanes.errors import ConfigError, DataError
-from ssl_lanes.params import EvaluateParams, ManeuverLabelsParams, TrainParams
+from ssl_lanes.params import (
+    CityName,
+    EvaluateParams,
+    ManeuverLabelsParams,
+    TrainParams,
+    load_params,
+)
 from ssl_lanes.pipeline.maneuvers.labels import read_labels
 from ssl_lanes.pipeline.maneuvers.stage import run_maneuvers
 from ssl_lanes.pipeline.shards import iter_scenes
@@ -325,3 +332,26 @@ def test_bad_options(data: Path) -> None:
         make_loader(ShardDataset(data / "shards/train", block_size=6), 4, num_workers=2)
     with pytest.raises(DataError, match="no part"):
         ShardDataset(data / "labels")
+
+
+def test_new_city_among_argoverse2s_six_keeps_an_exact_fraction_of_the_others(
+        tmp_path: Path) -> None:
+    """AV2 city names select like v1's: one city in full, round(f · m) of the m others, nested."""
+    rng = np.random.default_rng(3)
+    cities = np.array(typing.get_args(CityName)[2:])[rng.integers(0, 6, 600)]
+    seq_ids = rng.permutation(10_000)[:600].astype(np.int64)
+    home = cities == "austin"
+    picks = {}
+    for f in (0.0, 0.2, 0.5):
+        keep = SceneSelection(city="austin", other_city_fraction=f).keep(seq_ids, cities)
+        assert np.array_equal(keep & home, home)
+        assert int((keep & ~home).sum()) == round(f * int((~home).sum()))
+        picks[f] = set(seq_ids[keep & ~home].tolist())
+    assert picks[0.0] <= picks[0.2] <= picks[0.5]
+    params = tmp_path / "params.yaml"
+    params.write_text("train: {city: washington-dc}\nevaluate: {city: palo-alto}\n")
+    loaded = load_params(params)
+    assert (loaded.train.city, loaded.evaluate.city) == ("washington-dc", "palo-alto")
+    params.write_text("train: {city: Austin}\n")
+    with pytest.raises(ConfigError, match="city"):
+        load_params(params)

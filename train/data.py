@@ -105,7 +105,7 @@ class SceneSelection:
     (so a smaller fraction keeps a subset of a larger one):
     - `fraction`: exactly round(fraction · n) of the n scenes.
     - `city`: every scene of this city, plus exactly round(other_city_fraction · m) of the m
-      scenes of the other city (other_city_fraction 0: this city only).
+      scenes of the other cities (other_city_fraction 0: this city only).
     - `classes`: only scenes whose label is one of these codes (labels: the `label_column` of the
       maneuvers stage's table — `maneuver`, the pseudo-label, or `truth`, the synthetic truth).
     - `balance` "straight2x": every maintain_speed scene, and of every other class at most half
