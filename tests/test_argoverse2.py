@@ -279,20 +279,16 @@ def test_bad_scenario_is_one_line(tmp_path: Path, case: str,
     _expect_one_line(root, path, message, capsys)
 
 
-def test_truncated_map_json_is_one_line(tmp_path: Path,
-                                        capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize("source,keep,message", [
+    (SCENARIO_MAP, 5000, "not valid JSON (truncated or corrupt?)"),
+    (SCENARIO, 4000, "not a readable Parquet file"),
+], ids=["map-json", "scenario-parquet"])
+def test_truncated_file_is_one_line(tmp_path: Path, source: Path, keep: int, message: str,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
     root = make_root(tmp_path / "r", ("val",))
-    path = root / "val" / SCENARIO_ID / SCENARIO_MAP.name
-    path.write_bytes(SCENARIO_MAP.read_bytes()[:5000])
-    _expect_one_line(root, path, "not valid JSON (truncated or corrupt?)", capsys)
-
-
-def test_truncated_scenario_parquet_is_one_line(tmp_path: Path,
-                                                capsys: pytest.CaptureFixture[str]) -> None:
-    root = make_root(tmp_path / "r", ("val",))
-    path = root / "val" / SCENARIO_ID / SCENARIO.name
-    path.write_bytes(SCENARIO.read_bytes()[:4000])
-    _expect_one_line(root, path, "not a readable Parquet file", capsys)
+    path = root / "val" / SCENARIO_ID / source.name
+    path.write_bytes(source.read_bytes()[:keep])
+    _expect_one_line(root, path, message, capsys)
 
 
 def test_scenario_folder_without_its_map_is_one_line(
