@@ -128,6 +128,8 @@ def _cmd_table(args: argparse.Namespace, params: Params) -> int:
         print(tables.describe(tables.list_specs(args.tables)), end="")
         return 0
     spec = tables.find_spec(args.name, args.tables)
+    if args.rows:
+        spec = tables.select_rows(spec, [n.strip() for n in args.rows.split(",") if n.strip()])
     if args.table_command == "run":
         return tables.run_table(spec, args.seeds, args.set or [], args.jobs)
     if args.format == "png" and not args.output:
@@ -232,6 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
     tshow = tsub.add_parser("show", help="mean ± std per row, paper numbers, paired Δ")
     for p in (trun, tshow):
         p.add_argument("name", help="table name (tables/NAME.yaml)")
+        p.add_argument("--rows", metavar="ROW[,ROW...]",
+                       help="only these rows (and the rows their Δ is measured against)")
     trun.add_argument("--seeds", type=int, default=3, help="train.seed 0..N-1 (default 3)")
     trun.add_argument("-S", "--set", action="append", metavar="KEY=VALUE",
                       help="param override applied to every row (repeatable)")

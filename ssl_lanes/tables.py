@@ -17,6 +17,7 @@ the paper prints them (miss rates in percent; the spec's `percent` list names th
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -181,6 +182,18 @@ def list_specs(tables_dir: str | Path = TABLES_DIR) -> list[TableSpec]:
     if not folder.is_dir():
         raise ConfigError(f"{folder}: no such folder of table specs")
     return [load_spec(p) for p in sorted(folder.glob("*.yaml"))]
+
+
+def select_rows(spec: TableSpec, names: Sequence[str]) -> TableSpec:
+    """The spec with only the named rows, plus the reference rows their Δ is measured against
+    (so a subset still renders its Δ), in the spec's order."""
+    known = {r.name for r in spec.rows}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ConfigError(f"{spec.path}: no row {unknown[0]!r} (rows: {', '.join(sorted(known))})")
+    keep = set(names)
+    keep |= {ref for r in spec.rows if r.name in keep and (ref := spec.reference_of(r))}
+    return dataclasses.replace(spec, rows=tuple(r for r in spec.rows if r.name in keep))
 
 
 def find_spec(name: str, tables_dir: str | Path = TABLES_DIR) -> TableSpec:

@@ -485,3 +485,21 @@ def test_forest_plot_draws_the_paired_differences(tmp_path: Path,
     assert (tmp_path / "again.png").read_bytes() == png
     assert main(argv) == 2
     assert capsys.readouterr().err.strip().count("\n") == 0
+
+
+def test_rows_subset_keeps_the_references_it_needs(capsys: pytest.CaptureFixture[str]) -> None:
+    fixes = tables.find_spec("fixes", REPO / "tables")
+    sub = tables.select_rows(fixes, ["success-radius", "mask-metres"])
+    assert [r.name for r in sub.rows] == ["mask", "mask-metres", "success", "success-radius"]
+    assert [r.name for r in tables.select_rows(fixes, ["mask"]).rows] == ["mask"]
+    with pytest.raises(ConfigError, match=r"fixes\.yaml: no row 'masks'"):
+        tables.select_rows(fixes, ["masks"])
+
+    argv = ["table", "--tables", str(REPO / "tables"), "show", "pretext", "--from-json",
+            str(FIXTURE), "--format", "csv", "--rows", "d2i"]
+    assert main(argv) == 0
+    rows = read_csv(capsys.readouterr().out)
+    assert [r["row"] for r in rows] == ["baseline-terminal", "d2i"]
+    full = {r["row"]: r for r in read_csv(tables.render_table(
+        tables.find_spec("pretext", REPO / "tables"), fixture_doc(), "csv"))}
+    assert rows == [full["baseline-terminal"], full["d2i"]]
