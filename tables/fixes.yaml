@@ -1,6 +1,6 @@
 # `ssl-lanes table run fixes` / `ssl-lanes table show fixes`: the choices where the paper, its
-# reference code and a literal reading differ, each against the project's default (success-radius
-# against success; the other rows against mask). Not a paper table: there is no paper column.
+# reference code and a literal reading differ, each against the project's default: the mask rows
+# against mask, success-radius against success. Not a paper table: there is no paper column.
 title: Pretext-task choices
 description: Effect of each paper-vs-reference choice (mask centre units, decoder heads, success positives)
 source: "Not a paper table: the defaults chosen for lane masking and success/failure"
@@ -20,6 +20,7 @@ rows:
   - name: success
     label: "Success/failure, defaults: positives anywhere near the end, linear head"
     set: [pretext=success]
+    reference: success
   - name: success-radius
     label: Success/failure, positives only within the 30 m candidate radius
     set: [pretext=success, success.positives=radius]
