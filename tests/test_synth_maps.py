@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 import typing
 from collections.abc import Sequence
 from dataclasses import fields
@@ -109,10 +108,9 @@ def test_deterministic(city: City) -> None:
 
 
 @pytest.mark.parametrize("city", list(City))
-def test_tiny_is_fast_and_small(city: City) -> None:
-    t0 = time.perf_counter()
+def test_tiny_is_small(city: City) -> None:
+    """(Its generation time is a figure of benchmarks/synth_city.py, not a test.)"""
     segs = generate_city(city, PROFILES["tiny"].roads, np.random.default_rng(0))
-    assert time.perf_counter() - t0 < 1.0
     assert 50 < len(segs) < 2000
     assert sum(s.is_intersection for s in segs) > 0
 
@@ -403,9 +401,7 @@ def _node_density(city: City, segs: list[LaneSegment], rng: np.random.Generator,
 
 @pytest.mark.parametrize("city", list(City))
 def test_dense_profile_has_argoverse_density(city: City) -> None:
-    t0 = time.perf_counter()
     segs = generate_city(city, PROFILES["dense"].roads, np.random.default_rng(0))
-    assert time.perf_counter() - t0 < 10.0
     counts = _node_density(city, segs, np.random.default_rng(1))
     assert 1000 <= counts.mean() <= 1500, counts.mean()
 
