@@ -14,15 +14,21 @@ def concat_ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return np.arange(int(ends[-1]) if ends.size else 0, dtype=np.int64) + shift
 
 
+def run_starts(values: np.ndarray) -> np.ndarray:
+    """(n,) bool: True where a run of equal consecutive values begins (always at index 0)."""
+    out = np.empty(values.size, dtype=bool)
+    if values.size:
+        out[0] = True
+        np.not_equal(values[1:], values[:-1], out=out[1:])
+    return out
+
+
 def sorted_unique(keys: np.ndarray) -> np.ndarray:
     """Sorted distinct values of a 1-D integer array (sort + mask; faster than np.unique here)."""
     keys = np.sort(keys)
     if keys.size < 2:
         return keys
-    keep = np.empty(keys.size, dtype=bool)
-    keep[0] = True
-    np.not_equal(keys[1:], keys[:-1], out=keep[1:])
-    return keys[keep]
+    return keys[run_starts(keys)]
 
 
 def exclusive_cumsum(counts: np.ndarray) -> np.ndarray:

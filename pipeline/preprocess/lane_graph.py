@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..arrays import concat_ranges, exclusive_cumsum, sorted_unique
+from ..arrays import concat_ranges, exclusive_cumsum, run_starts, sorted_unique
 from ..types import CityMap, TurnDirection
 from .config import PreprocessConfig
 
@@ -222,6 +222,13 @@ def _key_powers(keys: np.ndarray, k: int, n: int, num_scales: int) -> list[np.nd
 _LITTLE = sys.byteorder == "little"
 
 
+def _pair_shift(base: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Per row, base[s] in both 32-bit halves of an int64 (block s has counts[s] rows): subtracted
+    from an int32 pair (u, v) viewed as one int64 it subtracts base[s] from u and from v (no
+    borrow while u, v >= base[s]; either byte order)."""
+    return np.repeat(base[:-1].astype(np.int64) * 0x1_0000_0001, counts)
+
+
 def _edges(keys: np.ndarray, k: int, base: np.ndarray | None = None,
            bounds: np.ndarray | None = None) -> np.ndarray:
     """(E, 2) int32 rows (u, v) of keys (u << k) | v, less `base[s]` on rows bounds[s]:bounds[s+1]
@@ -237,7 +244,7 @@ def _edges(keys: np.ndarray, k: int, base: np.ndarray | None = None,
     row <<= 32
     row |= keys >> k
     if base is not None and bounds is not None and base[:-1].any():  # (u, v) >= base: no borrow
-        row -= np.repeat(base[:-1].astype(np.int64) * 0x1_0000_0001, np.diff(bounds))
+        row -= _pair_shift(base, np.diff(bounds))
     return row.view(np.int32).reshape(-1, 2)
 
 
@@ -326,10 +333,7 @@ def _left_right(lane_offsets: np.ndarray, pre_pairs: np.ndarray, suc_pairs: np.n
         return _EMPTY_EDGES, _EMPTY_EDGES
 
     # per (side, a) group: its candidate lanes c[g_start[g]:g_start[g] + g_nc[g]]
-    new_group = np.empty(group.size, dtype=bool)
-    new_group[0] = True
-    np.not_equal(group[1:], group[:-1], out=new_group[1:])
-    g_start = np.flatnonzero(new_group)
+    g_start = np.flatnonzero(run_starts(group))
     g_nc = np.diff(np.append(g_start, group.size))
     g_side, g_lane = np.divmod(group[g_start], num_lanes)
     g_rows = np.take(nn, g_lane)
@@ -363,19 +367,13 @@ def _left_right(lane_offsets: np.ndarray, pre_pairs: np.ndarray, suc_pairs: np.n
     dx = np.repeat(xi, counts) - np.take(x, j)
     dy = np.repeat(yi, counts) - np.take(y, j)
     d2 = dx * dx + dy * dy
-    new_row = np.empty(pair_r.size, dtype=bool)
-    new_row[0] = True
-    np.not_equal(pair_r[1:], pair_r[:-1], out=new_row[1:])
-    row_pairs = np.flatnonzero(new_row)  # first (row, lane) pair of each remaining row
+    row_pairs = np.flatnonzero(run_starts(pair_r))  # first (row, lane) pair of each row
     rows = np.take(pair_r, row_pairs)
     seg = np.take(exclusive_cumsum(counts), row_pairs)  # first node pair of each row
     seg_len = np.diff(np.append(seg, d2.size))
     best = np.minimum.reduceat(d2, seg)
     at_min = np.flatnonzero(d2 == np.repeat(best, seg_len))
-    first_min = np.empty(at_min.size, dtype=bool)
-    first_min[0] = True
-    seg_of = np.searchsorted(seg, at_min, side="right")
-    np.not_equal(seg_of[1:], seg_of[:-1], out=first_min[1:])
+    first_min = run_starts(np.searchsorted(seg, at_min, side="right"))
     u, v = np.take(row_i, rows), np.take(j, at_min[first_min])
 
     heading = np.arctan2(feats[:, 1], feats[:, 0])
@@ -436,8 +434,8 @@ def _cut(e: np.ndarray, base: np.ndarray) -> list[np.ndarray]:
     if base.size == 2 and base[0] == 0:  # one scene: already local
         return [e]
     b = np.searchsorted(e[:, 0], base)
-    shift = np.repeat(base[:-1].astype(np.int64) * 0x1_0000_0001, np.diff(b))
-    local = (np.ascontiguousarray(e).view(np.int64)[:, 0] - shift).view(np.int32).reshape(-1, 2)
+    local = (np.ascontiguousarray(e).view(np.int64)[:, 0] - _pair_shift(base, np.diff(b))
+             ).view(np.int32).reshape(-1, 2)
     return [local[b[s]:b[s + 1]] for s in range(base.size - 1)]
 
 
