@@ -54,6 +54,7 @@ class AtomicFile:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = temp_path(self.path)
+        # "xb": unlike mkstemp, honours the umask (no 0600 files)
         self.file: BinaryIO = open(self.tmp, "xb")  # noqa: SIM115 - closed by commit / abort
 
     def commit(self) -> Path:
@@ -68,17 +69,13 @@ class AtomicFile:
 
 def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
     """Call `write(binary_file)` on a temp file beside `path`, then rename it onto `path`."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path(path)
+    out = AtomicFile(path)
     try:
-        with open(tmp, "xb") as f:  # unlike mkstemp, honours the umask (no 0600 files)
-            write(f)
-        os.replace(tmp, path)
+        write(out.file)
+        return out.commit()
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        out.abort()  # also when the rename fails: no temp file is left behind
         raise
-    return path
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
