@@ -25,6 +25,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from tqdm import tqdm
@@ -95,9 +96,20 @@ def _density(city_map: CityMap, step19: np.ndarray) -> tuple[int, int]:
     return nodes, actors
 
 
-def _make_sequence(job: tuple[int, int, int, int]) -> tuple:
-    """(split, seq_id, city, maneuver code, lane nodes, actors[, scenario_id]) of one written
-    sequence (lane nodes and actors within ±100 m of the AGENT "now")."""
+class _Written(NamedTuple):
+    """One written sequence: what ground_truth.csv and SYNTHETIC.json report of it."""
+
+    split: str
+    seq_id: int
+    city: str
+    maneuver: int
+    lane_nodes: int  # lane nodes within ±100 m of the AGENT "now"
+    actors: int  # actors within ±100 m of the AGENT "now"
+    scenario_id: str | None = None  # Argoverse 2 only
+    lanes: int = 0  # lanes of the scenario's local map (Argoverse 2 only)
+
+
+def _make_sequence(job: tuple[int, int, int, int]) -> _Written:
     seed, split_index, index, seq_id = job
     rng = np.random.default_rng(_sequence_seed(seed, split_index, index))
     city = City.MIA if rng.random() < _STATE["mia_fraction"] else City.PIT
@@ -105,15 +117,15 @@ def _make_sequence(job: tuple[int, int, int, int]) -> tuple:
     if _STATE["local"] is not None:  # Argoverse 2
         scene = _STATE["generators"][city].scene(seq_id, AV2_SPLIT_STEPS[split], rng)
         w = write_scenario(_STATE["out"] / split, scene, _STATE["local"][city], rng)
-        return (split, w.seq_id, w.city, int(scene.maneuver), w.lane_nodes_100m,
-                w.actors_now_100m, w.scenario_id, w.lanes)
+        return _Written(split, w.seq_id, w.city, int(scene.maneuver), w.lane_nodes_100m,
+                        w.actors_now_100m, w.scenario_id, w.lanes)
     scene = _STATE["generators"][city].scene(seq_id, SPLIT_STEPS[split], rng)
     seq = scene.sequence
     write_forecasting_csv(_STATE["out"] / SPLIT_DIRS[split] / f"{seq_id}.csv", seq)
     at19 = seq.row_step == OBS_STEPS - 1
     step19 = seq.xy[at19][np.argsort(seq.row_track[at19], kind="stable")]
     nodes, actors = _density(_STATE["maps"][city], step19)
-    return split, seq_id, city.value, int(scene.maneuver), nodes, actors
+    return _Written(split, seq_id, city.value, int(scene.maneuver), nodes, actors)
 
 
 def _jobs(seed: int, counts: dict[str, int]) -> Iterator[tuple[int, int, int, int]]:
@@ -142,7 +154,7 @@ def _generate_into(tmp: Path, out: Path, profile: str, seed: int, spec: SynthPro
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) // 50 + 1))
     init = (generators, maps, tmp, spec.mia_fraction, local)
     bar = tqdm(total=len(jobs), desc=f"synth {profile}", unit="seq", smoothing=0.1)
-    rows = []
+    rows: list[_Written] = []
     if workers == 1:
         _init_worker(*init)
         results: Iterator = map(_make_sequence, jobs)
@@ -158,16 +170,12 @@ def _generate_into(tmp: Path, out: Path, profile: str, seed: int, spec: SynthPro
         if workers > 1:
             pool.terminate()
 
-    if av2:
-        lines = ["split,seq_id,city,maneuver,scenario_id"]
-        lines += [f"{r[0]},{r[1]},{r[2]},{Maneuver(r[3]).name.lower()},{r[6]}" for r in rows]
-    else:
-        lines = ["split,seq_id,city,maneuver"]
-        lines += [f"{sp},{sid},{city},{Maneuver(m).name.lower()}"
-                  for sp, sid, city, m, _, _ in rows]
+    lines = ["split,seq_id,city,maneuver" + (",scenario_id" if av2 else "")]
+    lines += [f"{r.split},{r.seq_id},{r.city},{Maneuver(r.maneuver).name.lower()}"
+              + (f",{r.scenario_id}" if av2 else "") for r in rows]
     (tmp / GROUND_TRUTH_FILE).write_text("\n".join(lines) + "\n")
-    nodes = np.array([r[4] for r in rows], dtype=float)
-    actors = np.array([r[5] for r in rows], dtype=float)
+    nodes = np.array([r.lane_nodes for r in rows], dtype=float)
+    actors = np.array([r.actors for r in rows], dtype=float)
     summary = SynthSummary(
         root=str(out), profile=profile, seed=seed, counts=n,
         lanes_per_city={c.value: m.num_lanes for c, m in maps.items()},
@@ -186,10 +194,11 @@ def _generate_into(tmp: Path, out: Path, profile: str, seed: int, spec: SynthPro
         "lanes_per_city": summary.lanes_per_city,
         "mean_lane_nodes_within_100m": summary.mean_lane_nodes_100m,
         "mean_actors_at_step19_within_100m": summary.mean_actors_step19_100m,
-        "maneuver_counts": {m.name.lower(): int(sum(r[3] == m for r in rows)) for m in Maneuver},
+        "maneuver_counts": {m.name.lower(): sum(r.maneuver == m for r in rows)
+                            for m in Maneuver},
     }
     if av2:  # keys of Argoverse 2 roots only (v1 roots keep their bytes)
-        lanes = np.array([r[7] for r in rows], dtype=float)
+        lanes = np.array([r.lanes for r in rows], dtype=float)
         meta.update({
             "format": data_format,
             "steps": {"observed": horizon.obs_steps, "future": horizon.pred_steps},
