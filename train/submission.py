@@ -23,6 +23,7 @@ import torch
 from ssl_lanes.errors import DataError
 from ssl_lanes.files import atomic_write, output_lock
 
+from ..pipeline.argoverse2.scenario import PRED_STEPS
 from ..pipeline.shards import iter_scenes, shard_paths
 from .batch import collate
 from .data import SCENE_COLUMNS
@@ -30,7 +31,7 @@ from .model import SSLLanesNet
 from .predict import forecast, load_model
 
 MAX_MODES = 6
-HORIZON = 60  # av2's AV2_SCENARIO_PRED_TIMESTEPS
+HORIZON = PRED_STEPS  # av2's AV2_SCENARIO_PRED_TIMESTEPS
 SUBMISSION_SCHEMA = pa.schema([
     pa.field("scenario_id", pa.string(), nullable=False),
     pa.field("track_id", pa.string(), nullable=False),

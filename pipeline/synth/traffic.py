@@ -49,6 +49,8 @@ from scipy.ndimage import correlate1d
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from ..argoverse2.scenario import OBS_STEPS as AV2_OBS_STEPS
+from ..argoverse2.scenario import PRED_STEPS as AV2_PRED_STEPS
 from ..arrays import concat_ranges
 from ..constants import AV_TRACK_ID, OBS_STEPS, PRED_STEPS, SAMPLING_HZ
 from ..types import CityMap, ForecastingSequence, Maneuver, ObjectType, TurnDirection
@@ -128,7 +130,7 @@ class Horizon:
 #: Argoverse v1 scenes: 20 observed + 30 future steps, maneuvers 3 s after step 19.
 V1_HORIZON = Horizon(OBS_STEPS, PRED_STEPS, LONGITUDINAL_X)
 #: Argoverse 2 scenes: 50 observed + 60 future steps, maneuvers 6 s after step 49.
-AV2_HORIZON = Horizon(50, 60, LONGITUDINAL_X_6S)
+AV2_HORIZON = Horizon(AV2_OBS_STEPS, AV2_PRED_STEPS, LONGITUDINAL_X_6S)
 
 
 @dataclass(frozen=True)
