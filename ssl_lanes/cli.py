@@ -152,6 +152,35 @@ def _cmd_table(args: argparse.Namespace, params: Params) -> int:
     return 0
 
 
+def _cmd_curve(args: argparse.Namespace, params: Params) -> int:
+    from .files import atomic_write_bytes
+    from .train import curve
+
+    if args.curve_command == "run":
+        try:
+            steps = [int(x) for x in args.steps.split(",")]
+            seeds = [int(x) for x in args.seeds.split(",")]
+        except ValueError:
+            raise ConfigError("curve run: --steps and --seeds are comma-separated integers, "
+                              f"got {args.steps!r} and {args.seeds!r}") from None
+        curve.run_curve(params, params.preprocess.out, params.maneuver_labels.out, steps, seeds,
+                        args.work, args.records)
+        return 0
+    header, points = curve.read_records(args.records)
+    if args.format == "png":
+        if not args.output:
+            raise ConfigError("curve show --format png needs -o FILE")
+        atomic_write_bytes(args.output, curve.render_png(header, points))
+        return 0
+    text = (curve.render_md(header, points) if args.format == "md"
+            else curve.render_csv(points))
+    if args.output:
+        atomic_write_bytes(args.output, text.encode())
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
 def _cmd_submit(args: argparse.Namespace, params: Params) -> int:
     from .train.submission import run_submission
     from .train.trainer import pick_device
@@ -248,6 +277,20 @@ def build_parser() -> argparse.ArgumentParser:
     tshow.add_argument("--from-json", help="a saved `dvc exp show --json` document")
     tshow.add_argument("-o", "--output", help="write here (atomically) instead of stdout")
     table.set_defaults(func=_cmd_table)
+
+    curve = sub.add_parser("curve", help="learning curve: val metrics against schedule length")
+    csub = curve.add_subparsers(dest="curve_command", required=True)
+    crun = csub.add_parser("run", help="train + evaluate each seed x schedule not yet recorded")
+    crun.add_argument("--steps", default="250,500,1000,2000,4000",
+                      help="schedule lengths (default 250,500,1000,2000,4000)")
+    crun.add_argument("--seeds", default="0,1,2", help="train.seed values (default 0,1,2)")
+    crun.add_argument("--work", default="data/curve", help="runs and checkpoints (resumable)")
+    crun.add_argument("--records", default="results/curve.json", help="records file")
+    cshow = csub.add_parser("show", help="render a records file")
+    cshow.add_argument("--records", default="results/curve.json", help="records file")
+    cshow.add_argument("--format", choices=["md", "csv", "png"], default="md")
+    cshow.add_argument("-o", "--output", help="write here (atomically) instead of stdout")
+    curve.set_defaults(func=_cmd_curve)
     return parser
 
 

@@ -140,6 +140,21 @@ def fingerprint(params: Params, shards: Path, labels: Path | None,
     return h.hexdigest()[:16]
 
 
+def _labels_used(params: Params, labels_dir: str | Path | None) -> Path | None:
+    """The maneuver label folder when this configuration reads it, else None."""
+    needs = "maneuver" in params.pretext_tasks or params.train.maneuver_balance != "none"
+    return Path(labels_dir) if labels_dir is not None and needs else None
+
+
+def run_fingerprint(params: Params, shards_dir: str | Path, labels_dir: str | Path | None,
+                    init_map_from: str | Path | None = None) -> str:
+    """The fingerprint `run_training` gives a run with these arguments (what its checkpoint
+    must carry to be resumed)."""
+    return fingerprint(params, Path(shards_dir), _labels_used(params, labels_dir),
+                       Path(init_map_from) if init_map_from is not None
+                       and params.train.init_map == "pretrain" else None)
+
+
 # ---- RNG states as plain data (checkpoints load with weights_only=True) -------------------------
 
 
@@ -327,8 +342,7 @@ def _setup(params: Params, shards_dir: Path, labels_dir: str | Path | None,
         # sharing this folder), and nothing else is touched (checkpoints/ persists across runs).
         remove_debris(out / "checkpoints" / "last.pt")
         remove_debris(out / "model.pt")
-    needs_labels = "maneuver" in params.pretext_tasks or t.maneuver_balance != "none"
-    labels = Path(labels_dir) if labels_dir is not None and needs_labels else None
+    labels = _labels_used(params, labels_dir)
     label_table = read_labels(labels, "train") if labels is not None else None
     dataset = ShardDataset.for_training(shards_dir / "train", t, labels=label_table,
                                         rank=ddp.rank, world_size=ddp.world)
@@ -352,8 +366,7 @@ def _setup(params: Params, shards_dir: Path, labels_dir: str | Path | None,
         class_counts = np.bincount(codes[codes >= 0], minlength=len(Maneuver))
     use_amp = t.amp and device.type == "cuda"
     run = _Run(params=params, ddp=ddp, device=device, shards_dir=shards_dir, out=out,
-               key=fingerprint(params, shards_dir, labels,
-                               init_map_from if t.init_map == "pretrain" else None),
+               key=run_fingerprint(params, shards_dir, labels_dir, init_map_from),
                dataset=dataset, init_map_from=init_map_from,
                loader=make_loader(dataset, t.batch_size, t.num_workers), val_loader=val_loader,
                total=total, stop=min(total, max_steps) if max_steps is not None else total,
