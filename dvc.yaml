@@ -102,6 +102,7 @@ stages:
     deps:
       - ${preprocess.out}/train
       - ${preprocess.out}/val
+      - ${maneuver_labels.out}  # read under train.maneuver_balance
       - ssl_lanes/__init__.py
       - ssl_lanes/cli.py
       - ssl_lanes/errors.py
@@ -128,6 +129,12 @@ stages:
       - pretrain
       - model
       - loss
+      # the training run's scenes and seed (pretraining sees exactly what training sees)
+      - train.seed
+      - train.fraction
+      - train.city
+      - train.other_city_fraction
+      - train.maneuver_balance
     outs:
       - ${pretrain.out}/model.pt  # its resume checkpoints, like train's, are not an output
     metrics:

@@ -108,6 +108,7 @@ success:
 
 # The lane-masking model whose map encoder initialises training when train.init_map is
 # pretrain (the paper's final recipe). steps 0: no pretraining, an untrained placeholder.
+# It pretrains on the training run's own scenes and (by default) seed.
 pretrain:
   out: data/pretrain
   steps: 0
@@ -116,8 +117,8 @@ pretrain:
   lr_decay_at: 0.775
   lr_after: 0.0001
   pretext_weight: 1.0
-  seed: 0
-  rotation: none
+  seed: null           # null: train.seed (one encoder per seed); the scenes are always train's
+  rotation: none       # selection (train.fraction, city, other_city_fraction, maneuver_balance)
   mask:
     ratio: 0.4
     mode: lane

@@ -91,7 +91,8 @@ def _cmd_maneuvers(args: argparse.Namespace, params: Params) -> int:
 def _cmd_pretrain(args: argparse.Namespace, params: Params) -> int:
     from .train.pretrain import run_pretraining
 
-    path = run_pretraining(params, shards_dir=params.preprocess.out, results_dir=args.results,
+    path = run_pretraining(params, shards_dir=params.preprocess.out,
+                           labels_dir=params.maneuver_labels.out, results_dir=args.results,
                            max_steps=args.max_steps)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"pretrain: {path} ({params.pretrain.steps} steps)")

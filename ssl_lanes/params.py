@@ -290,7 +290,9 @@ class PretrainParams:
     lr_decay_at: float = 0.775
     lr_after: float = 1e-4
     pretext_weight: float = 1.0
-    seed: int = 0
+    #: None: `train.seed`, one encoder per training seed (scenes: always the training run's
+    #: selection, `train.fraction` / `city` / `other_city_fraction` / `maneuver_balance`)
+    seed: int | None = None
     rotation: Rotation = "none"
     mask: MaskParams = field(default_factory=MaskParams)
 

@@ -1006,8 +1006,8 @@ def test_a_folder_with_unimported_files_is_reported(repo_yaml: tuple[dict, dict]
     deps = dvc_yaml["stages"]["train"]["deps"]
     deps[:] = [d for d in deps if not d.startswith("train/")] + ["train"]
     assert check(REPO, dvc_yaml, params) == [
-        "train: code dep train covers files never imported: train/evaluate.py, train/figure.py, "
-        "train/pretrain.py, train/submission.py"]
+        "train: code dep train covers files never imported: train/curve.py, train/evaluate.py, "
+        "train/figure.py, train/pretrain.py, train/submission.py"]
 
 
 # --- the analysis itself, on a hand-written project with known answers ----------------------

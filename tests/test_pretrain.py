@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 import torch
 
@@ -16,6 +19,7 @@ from ssl_lanes.params import (
     TrainParams,
 )
 from ssl_lanes.testing import synthetic_shards
+from ssl_lanes.train import trainer
 from ssl_lanes.train.model import SSLLanesNet
 from ssl_lanes.train.predict import export_model, read_model_file
 from ssl_lanes.train.pretrain import pretrain_params, run_pretraining
@@ -94,3 +98,56 @@ def test_placeholder_then_recipe_from_a_trained_encoder(shards: Path, tmp_path: 
     summary = run_training(params, shards, None, results_dir=tmp_path / "t1", progress=False,
                            init_map_from=path)
     assert summary.steps == 2 and read_model_file(summary.model_path)["trained_steps"] == 2
+
+
+def _city_ids(shards: Path) -> tuple[np.ndarray, np.ndarray]:
+    table = pa.concat_tables(pq.read_table(p, columns=["seq_id", "city"])
+                             for p in sorted((shards / "train").glob("part-*.parquet")))
+    return table.column("seq_id").to_numpy(), np.asarray(table.column("city").to_pylist())
+
+
+@pytest.mark.parametrize("selection", [{"fraction": 0.25},
+                                       {"city": "PIT", "other_city_fraction": 0.2}],
+                         ids=["fraction-0.25", "new-city-PIT"])
+def test_pretraining_reads_the_scenes_training_reads(shards: Path, tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch,
+                                                     selection: dict) -> None:
+    """One epoch of batch-1 steps of pretraining and of training each: the seq ids they step on
+    are the same set, and that set is the selection computed here from the shards alone
+    (round(0.25 n) of the split; every PIT scene + round(0.2 m) of the m MIA scenes)."""
+    ids, cities = _city_ids(shards)
+    if "fraction" in selection:
+        expected_count = round(0.25 * ids.size)
+    else:
+        pit = set(ids[cities == "PIT"].tolist())
+        expected_count = len(pit) + round(0.2 * int((cities != "PIT").sum()))
+    seen: dict[str, list[int]] = {"pretrain": [], "train": []}
+    current: list[str] = []
+    original = trainer.train_step_losses
+
+    def recording(model, task, batch, *args, **kwargs):
+        seen[current[0]].extend(batch.seq_id.tolist())
+        return original(model, task, batch, *args, **kwargs)
+
+    monkeypatch.setattr(trainer, "train_step_losses", recording)
+    train = TrainParams(out=str(tmp_path / "train"), steps=expected_count, batch_size=1,
+                        num_workers=0, seed=5, **selection)
+    params = Params(pretrain=PretrainParams(out=str(tmp_path / "pre"), steps=expected_count,
+                                            batch_size=1), train=train)
+    assert pretrain_params(params).train.seed == 5  # follows the row's seed
+    current[:] = ["pretrain"]
+    run_pretraining(params, shards, results_dir=tmp_path / "r")
+    current[:] = ["train"]
+    run_training(params, shards, None, results_dir=tmp_path / "t", progress=False)
+    assert len(seen["pretrain"]) == len(set(seen["pretrain"])) == expected_count
+    assert set(seen["pretrain"]) == set(seen["train"])
+    if "city" in selection:
+        assert pit <= set(seen["train"])
+        assert set(seen["train"]) < set(ids.tolist())
+
+
+def test_pretraining_seed_follows_train_seed_unless_pinned() -> None:
+    for seed in (0, 3):
+        assert pretrain_params(Params(train=TrainParams(seed=seed))).train.seed == seed
+    pinned = Params(pretrain=PretrainParams(seed=7), train=TrainParams(seed=3))
+    assert pretrain_params(pinned).train.seed == 7

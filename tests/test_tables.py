@@ -70,7 +70,7 @@ def read_csv(text: str) -> list[dict[str, str]]:
 def test_every_table_the_paper_has_is_specified() -> None:
     """The paper's four tables plus ours: combined tasks and the pretext-choice (`fixes`) rows."""
     counts = {s.name: len(s.rows) for s in SPECS}
-    assert counts == {"pretext": 6, "masking": 4, "d2i": 2, "analysis": 24, "combined": 5,
+    assert counts == {"pretext": 6, "masking": 4, "d2i": 2, "analysis": 27, "combined": 5,
                       "fixes": 5}
 
 
@@ -180,7 +180,7 @@ def test_extra_override_may_not_redefine_a_row(tmp_path: Path) -> None:
     # An interpolation in a row resolves after every override, extras included.
     analysis = tables.find_spec("analysis", REPO / "tables")
     ours = tables.plan_table(analysis, 1, ["train.steps=7"], base)[1]
-    assert ours.name == "analysis-limited-ours-s0" and ours.params["pretrain"]["steps"] == 7
+    assert ours.name == "analysis-full-ours-s0" and ours.params["pretrain"]["steps"] == 7
 
 
 def test_table_list_and_errors_through_the_cli(capsys: pytest.CaptureFixture[str],
