@@ -132,18 +132,30 @@ def _cmd_table(args: argparse.Namespace, params: Params) -> int:
     if args.rows:
         spec = tables.select_rows(spec, [n.strip() for n in args.rows.split(",") if n.strip()])
     if args.table_command == "run":
-        return tables.run_table(spec, args.seeds, args.set or [], args.jobs)
+        return tables.run_table(spec, args.seeds, args.set or [], args.jobs,
+                                records=args.records)
     if args.format == "png" and not args.output:
         raise ConfigError("table show --format png needs -o FILE.png")
-    doc = (tables.read_exp_show_file(args.from_json) if args.from_json is not None else
-           tables.dvc_exp_show(rev=args.rev))
+    exps = None
+    if args.records is not None:
+        from . import table_records
+
+        if args.from_json is not None or args.rev is not None:
+            raise ConfigError("table show: --records renders from the file alone (no --from-json "
+                              "or --rev)")
+        exps = table_records.as_experiments(table_records.read_records(args.records))
+        doc = None
+    else:
+        doc = (tables.read_exp_show_file(args.from_json) if args.from_json is not None else
+               tables.dvc_exp_show(rev=args.rev))
     if args.format == "png":
         from .files import atomic_write_bytes
         from .table_plot import render_png
 
-        atomic_write_bytes(args.output, render_png(tables.table_result(spec, doc, args.seeds)))
+        atomic_write_bytes(args.output, render_png(tables.table_result(spec, doc, args.seeds,
+                                                                       exps)))
         return 0
-    text = tables.render_table(spec, doc, args.format, args.seeds)
+    text = tables.render_table(spec, doc, args.format, args.seeds, exps)
     if args.output:
         from .files import atomic_write_bytes
 
@@ -271,8 +283,13 @@ def build_parser() -> argparse.ArgumentParser:
                       help="param override applied to every row (repeatable)")
     trun.add_argument("--jobs", type=int, default=1,
                       help="experiments at a time (> 1: through the DVC queue)")
-    tshow.add_argument("--format", choices=["md", "csv", "png"], default="md",
-                       help="png: a forest plot of the paired differences (needs -o)")
+    tshow.add_argument("--format", choices=["md", "csv", "png", "latex"], default="md",
+                       help="png: a forest plot of the paired differences (needs -o); latex: a "
+                       "booktabs table")
+    for p in (trun, tshow):
+        p.add_argument("--records", metavar="FILE",
+                       help="records file: run skips and appends to it; show renders from it "
+                       "alone")
     tshow.add_argument("--seeds", type=int, help="expect train.seed 0..N-1 (default: seen)")
     tshow.add_argument("--rev", help="the experiments of this commit (default: HEAD's)")
     tshow.add_argument("--from-json", help="a saved `dvc exp show --json` document")

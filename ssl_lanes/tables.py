@@ -441,9 +441,11 @@ def _header(records: Iterable[ExpRecord]) -> dict[str, str]:
             "revision": one(rev)}
 
 
-def table_result(spec: TableSpec, doc: Any, seeds: int | None = None) -> TableResult:
-    """Per-row, per-metric mean ± std, paper number and paired Δ from `dvc exp show --json`."""
-    exps = parse_exp_show(doc)
+def table_result(spec: TableSpec, doc: Any, seeds: int | None = None,
+                 exps: dict[str, ExpRecord] | None = None) -> TableResult:
+    """Per-row, per-metric mean ± std, paper number and paired Δ from `dvc exp show --json`
+    (or from `exps`, e.g. a records file's, when given)."""
+    exps = parse_exp_show(doc) if exps is None else exps
     found: dict[str, dict[int, ExpRecord]] = {r.name: {} for r in spec.rows}
     for name, e in exps.items():
         for r in spec.rows:
@@ -572,13 +574,18 @@ def render_md(res: TableResult) -> str:
     return "\n".join(out) + "\n"
 
 
-def render_table(spec: TableSpec, doc: Any, fmt: str = "md", seeds: int | None = None) -> str:
-    res = table_result(spec, doc, seeds)
+def render_table(spec: TableSpec, doc: Any, fmt: str = "md", seeds: int | None = None,
+                 exps: dict[str, ExpRecord] | None = None) -> str:
+    res = table_result(spec, doc, seeds, exps)
     if fmt == "md":
         return render_md(res)
     if fmt == "csv":
         return render_csv(res)
-    raise ConfigError(f"unknown table format {fmt!r} (md | csv)")
+    if fmt == "latex":
+        from .table_latex import render_latex
+
+        return render_latex(res)
+    raise ConfigError(f"unknown table format {fmt!r} (md | csv | latex)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -733,8 +740,12 @@ def _queue_status(cwd: Path) -> dict[str, str]:
 
 def run_table(spec: TableSpec, seeds: int, extras: Sequence[str] = (), jobs: int = 1,
               cwd: str | Path = ".", out: TextIO = sys.stdout,
-              poll_seconds: float = 5.0) -> int:
-    """Run the table's missing experiments; 0 when every one finished, 1 otherwise."""
+              poll_seconds: float = 5.0, records: str | Path | None = None) -> int:
+    """Run the table's missing experiments; 0 when every one finished, 1 otherwise.
+
+    With `records` (a `table_records` file, relative to `cwd`): a row × seed recorded there with
+    the same params and code fingerprint is not run again, and every finished experiment of this
+    commit is written to it (after each sequential experiment and at the end)."""
     cwd = Path(cwd)
     if jobs < 1:
         raise ConfigError("--jobs must be >= 1")
@@ -746,10 +757,31 @@ def run_table(spec: TableSpec, seeds: int, extras: Sequence[str] = (), jobs: int
     head = _head(cwd)
     params = read_params_file(cwd / PARAMS_FILE)
     planned = plan_table(spec, seeds, extras, params)
+    recorded: list = []
+    seconds: dict[str, float] = {}
+    if records is not None:
+        from . import table_records as tr
+
+        records_path = cwd / records
+        recorded = tr.read_records(records_path)
+        code = tr.code_fingerprint(cwd)
+        known = {r.name: r for r in recorded if r.code == code}
+        planned_all = planned
+        planned = [p for p in planned
+                   if p.name not in known or known[p.name].params != p.params]
+
+        def save() -> None:
+            on_head = {n: e for n, e in parse_exp_show(dvc_exp_show(cwd)).items()
+                       if e.baseline == head}
+            new = tr.from_experiments(planned_all, on_head, code, seconds)
+            tr.write_records(records_path, tr.merge(recorded, new))
     todo, replace = pending(planned, parse_exp_show(dvc_exp_show(cwd)), head)
     progress = _Progress(len(todo), jobs, out)
-    progress.line(f"table {spec.name}: {len(planned)} experiments ({len(spec.rows)} rows × "
-                  f"{seeds} seeds) on {head[:7]}, {len(planned) - len(todo)} up to date, "
+    total = len(spec.rows) * seeds
+    progress.line(f"table {spec.name}: {total} experiments ({len(spec.rows)} rows × "
+                  f"{seeds} seeds) on {head[:7]}, {total - len(todo)} up to date"
+                  + (f" ({total - len(planned)} from {records})" if records is not None else "")
+                  + ", "
                   f"{len(todo)} to run" + (f", {jobs} at a time" if jobs > 1 else ""))
     if replace:
         progress.line(f"replacing {len(replace)} experiment(s) whose params differ: "
@@ -759,6 +791,8 @@ def run_table(spec: TableSpec, seeds: int, extras: Sequence[str] = (), jobs: int
         if res.returncode != 0:
             raise ConfigError(f"dvc exp remove failed: {_tail(res.stderr, 3).strip()}")
     if not todo:
+        if records is not None:
+            save()
         return 0
     logs = cwd / LOG_DIR
 
@@ -770,7 +804,10 @@ def run_table(spec: TableSpec, seeds: int, extras: Sequence[str] = (), jobs: int
             cmd += ["-S", o]
         rc = _run_logged(cmd, cwd, logs / f"{p.name}.log")
         text = (logs / f"{p.name}.log").read_text(errors="replace")
-        progress.finish(p.name, time.monotonic() - t, text, rc == 0)
+        seconds[p.name] = time.monotonic() - t
+        progress.finish(p.name, seconds[p.name], text, rc == 0)
+        if rc == 0 and records is not None:
+            save()
         if rc != 0:
             progress.line(f"{p.name} failed ({_exit(rc)}); last lines of "
                           f"{logs / (p.name + '.log')}:\n{_tail(text)}")
@@ -786,7 +823,10 @@ def run_table(spec: TableSpec, seeds: int, extras: Sequence[str] = (), jobs: int
             if not run_now(p):
                 return 1
         return 0
-    return _run_queued(rest, jobs, cwd, logs, progress, poll_seconds)
+    rc = _run_queued(rest, jobs, cwd, logs, progress, poll_seconds)
+    if records is not None:
+        save()
+    return rc
 
 
 def _run_queued(todo: list[Planned], jobs: int, cwd: Path, logs: Path, progress: _Progress,
