@@ -36,6 +36,7 @@ import yaml
 
 from .errors import ConfigError, SSLLanesError
 from .params import load_params
+from .user_files import expect, read_json, read_yaml
 
 #: Spec folder, relative to the project root (the folder holding dvc.yaml and params.yaml).
 TABLES_DIR = "tables"
@@ -111,12 +112,7 @@ def _str_list(value: Any, where: str) -> tuple[str, ...]:
 def load_spec(path: str | Path) -> TableSpec:
     """Parse and check one spec file; every problem is a `ConfigError` naming the file."""
     path = Path(path)
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})".replace("\n", " ")) from None
+    raw = read_yaml(path)
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     unknown = sorted(set(raw) - _SPEC_KEYS)
@@ -166,6 +162,8 @@ def load_spec(path: str | Path) -> TableSpec:
     if len(set(names)) != len(names):
         raise ConfigError(f"{path}: row names must be distinct")
     reference = raw.get("reference")
+    if reference is not None and not isinstance(reference, str):
+        raise ConfigError(f"{path}: reference must be a row name, got {reference!r}")
     refs = {r.reference for r in rows if r.reference} | ({reference} if reference else set())
     if not refs:
         raise ConfigError(f"{path}: name a reference row (table-level or per row) for Δ")
@@ -198,7 +196,7 @@ def select_rows(spec: TableSpec, names: Sequence[str]) -> TableSpec:
 
 def find_spec(name: str, tables_dir: str | Path = TABLES_DIR) -> TableSpec:
     path = Path(tables_dir) / f"{name}.yaml"
-    if not path.is_file():
+    if not path.exists():
         known = ", ".join(p.stem for p in sorted(Path(tables_dir).glob("*.yaml"))) or "none"
         raise ConfigError(f"{path}: no such table (known: {known})")
     return load_spec(path)
@@ -209,10 +207,17 @@ def find_spec(name: str, tables_dir: str | Path = TABLES_DIR) -> TableSpec:
 
 
 def read_params_file(path: str | Path) -> dict:
-    """params.yaml as DVC reads it (the form `dvc exp show --json` reports)."""
+    """params.yaml as DVC reads it (the form `dvc exp show --json` reports); a file that is not
+    a readable YAML mapping is a `ConfigError` naming it."""
+    from dvc.exceptions import DvcException
     from dvc.utils.serialize import load_yaml
 
-    data = load_yaml(str(path))
+    if not isinstance(read_yaml(path), dict):  # encoding, nesting, syntax: one line
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    try:
+        data = load_yaml(str(path))
+    except DvcException as exc:
+        raise ConfigError(f"{path}: {' '.join(str(exc).split())}") from None
     return json.loads(json.dumps(data))  # plain dicts/lists, as after a JSON round trip
 
 
@@ -269,31 +274,46 @@ class ExpRecord:
     state: str  # done | queued | running | failed
 
 
+def _mapping(value: Any, where: str) -> dict:
+    """`value` as a mapping ({} for a missing one, null)."""
+    return {} if value is None else expect(value, dict, where)
+
+
 def parse_exp_show(doc: Any, where: str = "dvc exp show --json") -> dict[str, ExpRecord]:
     """Experiments by name from a `dvc exp show --json` document (the first baseline listed
-    wins when a name repeats, i.e. the current commit's)."""
-    if not isinstance(doc, list):
-        raise ConfigError(f"{where}: expected a JSON list of baselines")
+    wins when a name repeats, i.e. the current commit's). A document of another shape is a
+    `ConfigError` naming `where` and the entry."""
+    expect(doc, list, where)
     out: dict[str, ExpRecord] = {}
-    for entry in doc:
-        if not isinstance(entry, dict) or entry.get("rev") == "workspace":
+    for i, entry in enumerate(doc):
+        at = f"{where}: [{i}]"
+        expect(entry, dict, at)
+        if entry.get("rev") == "workspace":
             continue
-        for exp in entry.get("experiments") or []:
-            revs = exp.get("revs") or []
+        for j, exp in enumerate(expect(entry.get("experiments") or [], list,
+                                       f"{at}.experiments")):
+            at_exp = f"{at}.experiments[{j}]"
+            expect(exp, dict, at_exp)
+            revs = expect(exp.get("revs") or [], list, f"{at_exp}.revs")
             if not revs:
                 continue
-            rev = revs[0]
-            name = rev.get("name") or exp.get("name")
+            rev = expect(revs[0], dict, f"{at_exp}.revs[0]")
+            name = expect(rev.get("name") or exp.get("name") or "", str, f"{at_exp}: name")
             if not name or name in out:
                 continue
-            data = rev.get("data") or {}
-            params = ((data.get("params") or {}).get(PARAMS_FILE) or {}).get("data") or {}
-            executor = exp.get("executor") or {}
-            state = executor.get("state") or "done"
+            data = _mapping(rev.get("data"), f"{at_exp}: data")
+            params_files = _mapping(data.get("params"), f"{at_exp}: data.params")
+            params = _mapping(_mapping(params_files.get(PARAMS_FILE), f"{at_exp}: params")
+                              .get("data"), f"{at_exp}: params")
+            executor = _mapping(exp.get("executor"), f"{at_exp}: executor")
+            state = expect(executor.get("state") or "done", str, f"{at_exp}: executor.state")
             state = "done" if state == "success" else state
             metrics = None
-            ev_out = (params.get("evaluate") or {}).get("out", "results/evaluate")
-            m = ((data.get("metrics") or {}).get(f"{ev_out}/metrics.json") or {}).get("data")
+            evaluate = params.get("evaluate")
+            ev_out = evaluate.get("out") if isinstance(evaluate, dict) else None
+            ev_out = ev_out if isinstance(ev_out, str) else "results/evaluate"
+            m = _mapping(_mapping(data.get("metrics"), f"{at_exp}: metrics")
+                         .get(f"{ev_out}/metrics.json"), f"{at_exp}: metrics").get("data")
             if isinstance(m, dict) and state == "done" and not rev.get("error"):
                 metrics = {k: float(v) for k, v in m.items()
                            if isinstance(v, (int, float)) and not isinstance(v, bool)}
@@ -418,9 +438,13 @@ def _matches(exp: ExpRecord, row: Row, seed: int) -> bool:
 
 def _header(records: Iterable[ExpRecord]) -> dict[str, str]:
     dataset, steps, batch, rev = set(), set(), set(), set()
+    def section(params: dict, key: str) -> dict:
+        value = params.get(key)
+        return value if isinstance(value, dict) else {}
+
     for e in records:
         p = e.params
-        data, synth, train = p.get("data", {}), p.get("synth", {}), p.get("train", {})
+        data, synth, train = section(p, "data"), section(p, "synth"), section(p, "train")
         if data.get("root") == synth.get("out"):
             counts = "/".join("preset" if synth.get(s) is None else str(synth.get(s))
                               for s in ("train", "val", "test"))
@@ -428,7 +452,8 @@ def _header(records: Iterable[ExpRecord]) -> dict[str, str]:
                         f"train/val/test sequences {counts})")
         else:
             dataset.add(f"Argoverse v1 at {data.get('root')}")
-        epochs = train.get("epochs") or 0
+        epochs = train.get("epochs")
+        epochs = epochs if isinstance(epochs, (int, float)) and not isinstance(epochs, bool) else 0
         steps.add(f"{epochs} epochs" if epochs > 0 else str(train.get("steps")))
         batch.add(str(train.get("batch_size")))
         rev.add(f"{e.baseline[:7]}" + (f" ({e.baseline_name})" if e.baseline_name else ""))
@@ -848,8 +873,7 @@ def describe(specs: Iterable[TableSpec]) -> str:
 
 
 def read_exp_show_file(path: str | Path) -> Any:
-    """A saved `dvc exp show --json` document."""
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read a dvc exp show --json document ({exc})") from None
+    """A saved `dvc exp show --json` document, its shape checked (`parse_exp_show`)."""
+    doc = read_json(path)
+    parse_exp_show(doc, str(path))
+    return doc

@@ -363,3 +363,75 @@ def test_utf8_bom_before_header_is_accepted(dataset_root: Path, tmp_path: Path, 
             assert (seq.city, seq.track_ids) == (ref.city, ref.track_ids)
     res = run_both(dataset_root, tmp_path, capsys, "train")
     assert (res.validate_code, res.preprocess_code) == (0, 0), res.preprocess_err
+
+
+# --- 8. the user's own files: one line, never a traceback -----------------------------------------
+
+
+def _one_error_line(capsys: pytest.CaptureFixture[str], code: int, *needles: str) -> str:
+    captured = capsys.readouterr()
+    assert code == 2, captured
+    [line] = captured.err.splitlines()
+    assert "Traceback" not in captured.err and all(n in line for n in needles), line
+    return line
+
+
+#: Past the YAML parser's recursion limit (it recurses per level, RecursionError).
+NESTED_YAML = "rows: " + "[" * 700 + "]" * 700 + "\n"
+
+
+@pytest.mark.parametrize(("content", "needle"), [
+    (b"title: caf\xe9\n", "not UTF-8 text (byte 0xe9 at offset 10)"),
+    (NESTED_YAML.encode(), "nested too deeply"),
+    (("rows: " + "[" * 70 + "]" * 70 + "\n").encode(), "nested too deeply"),
+    (b"title: T\ndescription: d\nmetrics: [m]\nreference: [a]\nrows: [{name: a}]\n",
+     "reference must be a row name, got ['a']"),
+    (None, "is a folder, not a file"),
+], ids=["not-utf8", "recursion", "depth-70", "reference-list", "folder"])
+def test_bad_table_spec_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                    content: bytes | None, needle: str) -> None:
+    spec = tmp_path / "tables" / "t.yaml"
+    spec.parent.mkdir()
+    if content is None:
+        spec.mkdir()
+    else:
+        spec.write_bytes(content)
+    for argv in (["show", "t", "--from-json", str(tmp_path / "none.json")], ["list"]):
+        code = main(["--params", str(tmp_path / "none.yaml"), "table", "--tables",
+                     str(spec.parent), *argv])
+        _one_error_line(capsys, code, str(spec), needle)
+
+
+REPO = Path(__file__).resolve().parents[1]
+EXP_SHOW = REPO / "tests" / "data" / "exp_show_pretext.json"
+SHOW = ["table", "--tables", str(REPO / "tables"), "show", "pretext"]
+
+
+@pytest.mark.parametrize(("doc", "needle"), [
+    ('[{"rev": "r", "experiments": ["x"]}]',
+     "[0].experiments[0]: expected a mapping, got a string"),
+    ('[{"rev": "r", "experiments": {"a": 1}}]', "[0].experiments: expected a list, got a mapping"),
+    ('[{"experiments": [{"revs": [7]}]}]', "[0].experiments[0].revs[0]: expected a mapping"),
+    ('[{"experiments": [{"revs": [{"name": ["n"]}]}]}]', "name: expected a string, got a list"),
+    ('[{"experiments": [{"revs": [{"name": "n", "data": []}]}]}]', "data: expected a mapping"),
+    ('[{"experiments": [{"revs": [{"name": "n", "data": {"params": {"params.yaml": '
+     '{"data": 3}}}}]}]}]', "params: expected a mapping, got an integer"),
+    ('[{"experiments": [{"executor": "run", "revs": [{"name": "n"}]}]}]',
+     "executor: expected a mapping, got a string"),
+    ('[{"experiments": [{"revs": [{"name": "n", "data": {"metrics": [1]}}]}]}]',
+     "metrics: expected a mapping, got a list"),
+    ('["x"]', "[0]: expected a mapping, got a string"),
+    ('{"rev": "r"}', "expected a list, got a mapping"),
+    ("[" * 100_000 + "]" * 100_000, "nested too deeply"),  # past json's recursion limit
+    ('[{"rev": "caf\xe9"}]', "not UTF-8 text"),
+    ("[{]", "not valid JSON"),
+], ids=["exp-str", "exps-map", "rev-int", "name-list", "data-list", "params-int", "executor-str",
+        "metrics-list", "entry-str", "doc-map", "recursion", "not-utf8", "syntax"])
+def test_malformed_exp_show_document_is_one_line(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str], doc: str,
+                                                 needle: str) -> None:
+    path = tmp_path / "show.json"
+    path.write_bytes(doc.encode("latin-1") if "\xe9" in doc else doc.encode())
+    code = main(["--params", str(tmp_path / "none.yaml"), *SHOW, "--from-json", str(path)])
+    line = _one_error_line(capsys, code, f"{path}: ", needle)
+    assert line.startswith(f"ssl-lanes table: error: {path}: "), line
