@@ -13,6 +13,7 @@ stages:
       - ssl_lanes/errors.py
       - ssl_lanes/files.py
       - ssl_lanes/params.py
+      - ssl_lanes/user_files.py
       - pipeline/__init__.py
       - pipeline/arrays.py
       - pipeline/constants.py
@@ -38,6 +39,7 @@ stages:
         - ssl_lanes/errors.py
         - ssl_lanes/files.py
         - ssl_lanes/params.py
+        - ssl_lanes/user_files.py
         - pipeline/__init__.py
         - pipeline/arrays.py
         - pipeline/constants.py
@@ -77,6 +79,7 @@ stages:
       - ssl_lanes/errors.py
       - ssl_lanes/files.py
       - ssl_lanes/params.py
+      - ssl_lanes/user_files.py
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py
@@ -107,6 +110,7 @@ stages:
       - ssl_lanes/errors.py
       - ssl_lanes/files.py
       - ssl_lanes/params.py
+      - ssl_lanes/user_files.py
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py
@@ -146,6 +150,7 @@ stages:
       - ssl_lanes/errors.py
       - ssl_lanes/files.py
       - ssl_lanes/params.py
+      - ssl_lanes/user_files.py
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py
@@ -197,6 +202,7 @@ stages:
       - ssl_lanes/errors.py
       - ssl_lanes/files.py
       - ssl_lanes/params.py
+      - ssl_lanes/user_files.py
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py

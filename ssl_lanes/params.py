@@ -7,14 +7,14 @@ code and tests can build configs without a file. Unknown keys are errors, not si
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, TypeVar
-
-import yaml
+from typing import Annotated, Any, Literal, TypeVar
 
 from .errors import ConfigError
+from .user_files import read_yaml
 
 T = TypeVar("T")
 
@@ -45,6 +45,49 @@ D2ILoss = Literal["regression", "classification"]
 SuccessPositives = Literal["anywhere", "radius"]
 NoiseTarget = Literal["agents", "lanes"]
 ManeuverBalance = Literal["none", "straight2x"]
+
+
+@dataclass(frozen=True)
+class Range:
+    """Bounds of a numeric field (`Annotated[int, Range(...)]`), checked when params.yaml is read;
+    every float field must also be finite."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False  # lo itself excluded
+
+    def check(self, value: float, where: str) -> None:
+        low_ok = self.lo is None or (value > self.lo if self.lo_open else value >= self.lo)
+        if not low_ok or (self.hi is not None and value > self.hi):
+            raise ConfigError(f"{where}: expected {self}, got {value!r}")
+
+    def __str__(self) -> str:
+        def num(x: float | None) -> str:
+            return str(int(x)) if x is not None and float(x).is_integer() else f"{x:g}"
+
+        if self.hi is not None:
+            return f"a value in {'(' if self.lo_open else '['}{num(self.lo)}, {num(self.hi)}]"
+        return f"a value {'>' if self.lo_open else '>='} {num(self.lo)}"
+
+
+# ---- range types: every numeric field is one of these (or checked in its section's
+# __post_init__); `load_params` rejects NaN, ±inf and values outside the range, naming the key.
+
+#: A count or size of at least one (batch sizes, shard sizes, model widths).
+PosInt = Annotated[int, Range(1)]
+#: A count where 0 means "none" or "the default" (workers, hops, steps, cadences).
+NonNegInt = Annotated[int, Range(0)]
+#: A random seed: numpy's legacy seeding takes [0, 2**32).
+Seed = Annotated[int, Range(0, 2**32 - 1)]
+#: A learning rate: > 0.
+PosFloat = Annotated[float, Range(0, lo_open=True)]
+#: A weight, distance, margin or exponent: >= 0.
+NonNegFloat = Annotated[float, Range(0)]
+#: A fraction of training, [0, 1].
+UnitFloat = Annotated[float, Range(0, 1)]
+#: An angle in degrees, [0, 180].
+AngleDeg = Annotated[float, Range(0, 180)]
+
 #: The pretext tasks of the paper, in registry order (`train/pretext/__init__.py: TASKS`).
 PretextTaskName = Literal["mask", "d2i", "maneuver", "success"]
 #: `pretext`: one task or `none` (the baseline); a list of tasks is `tuple[PretextTaskName, ...]`.
@@ -65,15 +108,15 @@ class SynthParams:
     """`ssl-lanes synth`: the embedded synthetic two-city dataset."""
 
     profile: SynthProfileName = "default"
-    seed: int = 0
+    seed: Seed = 0
     out: str = "data/synthetic"
     #: argoverse2: the same cities in the Argoverse 2 layout; `data.format: auto` then reads the
     #: root as Argoverse 2 (needs `model.num_preds: 60`; README "Using Argoverse 2").
     format: SynthFormat = "argoverse1"
     #: Per-split sequence counts; None keeps the profile's preset.
-    train: int | None = None
-    val: int | None = None
-    test: int | None = None
+    train: NonNegInt | None = None
+    val: NonNegInt | None = None
+    test: NonNegInt | None = None
 
 
 @dataclass(frozen=True)
@@ -81,17 +124,21 @@ class PreprocessParams:
     """`ssl-lanes preprocess`: raw sequences → Parquet shards (docs/format.md)."""
 
     out: str = "data/shards"
-    shard_size: int = 2048  # scenes per shard file (≈ 100 shards for the full train split)
-    row_group_size: int = 128  # scenes per Parquet row group
-    workers: int = 0  # 0 = all cores
+    shard_size: PosInt = 2048  # scenes per shard file (≈ 100 shards for the full train split)
+    row_group_size: PosInt = 128  # scenes per Parquet row group
+    workers: NonNegInt = 0  # 0 = all cores
     on_error: OnError = "fail"  # skipped sequences are listed in the split's report
     pred_range: tuple[float, float, float, float] = (-100.0, 100.0, -100.0, 100.0)
-    cross_dist: float = 6.0
-    cross_angle_deg: float = 45.0
+    cross_dist: NonNegFloat = 6.0
+    cross_angle_deg: AngleDeg = 45.0
 
     def __post_init__(self) -> None:
         if self.shard_size < 1 or self.row_group_size < 1:
             raise ConfigError("preprocess.shard_size and row_group_size must be >= 1")
+        x0, x1, y0, y1 = self.pred_range
+        if not (x0 < x1 and y0 < y1):
+            raise ConfigError("preprocess.pred_range must be [x_min, x_max, y_min, y_max] with "
+                              f"x_min < x_max and y_min < y_max, got {list(self.pred_range)}")
 
 
 @dataclass(frozen=True)
@@ -107,7 +154,7 @@ class ManeuverLabelsParams:
     #: (a parked AGENT's endpoint is measurement noise); 0 = the plain angle rule.
     stationary_radius: float = 0.0
     sample_size: int = 20000  # largest fit sample per group (seeded random subset beyond)
-    seed: int = 0  # sample draw and k-means initialisation
+    seed: Seed = 0  # sample draw and k-means initialisation
     size_tolerance: float = 0.01  # size_min/max = floor/ceil((1 ∓ tol) n / k)
     lateral_equal_size: bool = True  # size limits on the 2 lateral clusters too (paper)
     n_init: int = 10
@@ -144,29 +191,31 @@ class ManeuverLabelsParams:
 class ModelParams:
     """`model`: SSL-Lanes architecture (docs/method.md#model) [ref values as defaults]."""
 
-    n_actor: int = 128
-    n_map: int = 128
-    num_fuse: int = 2
-    num_mods: int = 6
-    num_preds: int = 30
-    m2a_dist: float = 12.0
-    a2a_dist: float = 100.0
+    n_actor: PosInt = 128
+    n_map: PosInt = 128
+    num_fuse: NonNegInt = 2
+    num_mods: PosInt = 6
+    num_preds: PosInt = 30
+    m2a_dist: NonNegFloat = 12.0
+    a2a_dist: NonNegFloat = 100.0
 
 
 @dataclass(frozen=True)
 class LossParams:
     """`loss`: prediction-loss constants and weights (docs/method.md#losses), ref defaults."""
 
-    cls_th: float = 2.0  # max-margin only for actors whose best mode ends within this (m)
-    cls_ignore: float = 0.2  # modes within this of the best endpoint error are not pushed down (m)
-    mgn: float = 0.2  # score margin
-    terminal_min_last: int = 16  # terminal term for actors whose last valid future index ≥ this
-    cls_weight: float = 1.0
-    reg_weight: float = 1.0
-    terminal_weight: float = 1.0
+    cls_th: NonNegFloat = 2.0  # max-margin only for actors whose best mode ends within this (m)
+    #: Modes within this (m) of the best endpoint error are not pushed down.
+    cls_ignore: NonNegFloat = 0.2
+    mgn: NonNegFloat = 0.2  # score margin
+    #: Terminal term for actors whose last valid future index is at least this.
+    terminal_min_last: NonNegInt = 16
+    cls_weight: NonNegFloat = 1.0
+    reg_weight: NonNegFloat = 1.0
+    terminal_weight: NonNegFloat = 1.0
     #: Actors whose last valid future step index is below this are left out of the prediction
     #: loss (1, the reference: an actor seen at future step 0 only has nothing to regress).
-    min_last_step: int = 1
+    min_last_step: NonNegInt = 1
 
 
 @dataclass(frozen=True)
@@ -175,8 +224,8 @@ class MaskParams:
 
     ratio: float = 0.4  # m_a: fraction of each lane's nodes masked (random mode: of all nodes)
     mode: MaskMode = "lane"
-    seg_weight: float = 0.7
-    ctr_weight: float = 0.3
+    seg_weight: NonNegFloat = 0.7
+    ctr_weight: NonNegFloat = 0.3
     #: Units of the reconstructed centres: `range` (scene-frame metres / 100, the ±100 m crop ≈ ±1,
     #: like the segment vectors) or `metres` (the literal rule: an MSE of ~10³ m² that dominates
     #: the total loss).
@@ -215,11 +264,11 @@ class ManeuverTaskParams:
 class SuccessParams:
     """`success`: success/failure end-point pretext (docs/labels.md#success-and-failure)."""
 
-    radius: float = 30.0  # candidate nodes within this of the AGENT at step 19 (m)
-    epsilon: float = 2.0  # positive when within this of the AGENT's last valid position (m)
-    att_dist: float = 8.0  # actors → nodes attention range (m)
-    alpha: float = 2.0  # focal loss exponents
-    beta: float = 4.0
+    radius: NonNegFloat = 30.0  # candidate nodes within this of the AGENT at step 19 (m)
+    epsilon: NonNegFloat = 2.0  # positive when within this of the AGENT's last valid position (m)
+    att_dist: NonNegFloat = 8.0  # actors → nodes attention range (m)
+    alpha: NonNegFloat = 2.0  # focal loss exponents
+    beta: NonNegFloat = 4.0
     #: `anywhere`: every node within epsilon of the AGENT's end is a positive, however far from
     #: the AGENT (the reference); `radius`: only candidates within `radius` can be positives.
     positives: SuccessPositives = "anywhere"
@@ -231,21 +280,21 @@ class TrainParams:
     """`train`: optimisation, data loading and checkpointing (docs/method.md#training)."""
 
     out: str = "data/train"  # checkpoints and exported model
-    batch_size: int = 32  # per process
-    epochs: float = 0.0  # training length in epochs of the (fractional) train split ...
-    steps: int = 1000  # ... or in optimiser steps when epochs is 0
-    lr: float = 1e-3
-    lr_decay_at: float = 0.775  # fraction of training after which lr drops (62 of 80 epochs)
-    lr_after: float = 1e-4
-    pretext_weight: float = 1.0  # α₂; the prediction loss has α₁ = 1
+    batch_size: PosInt = 32  # per process
+    epochs: NonNegFloat = 0.0  # training length in epochs of the (fractional) train split ...
+    steps: NonNegInt = 1000  # ... or in optimiser steps when epochs is 0
+    lr: PosFloat = 1e-3
+    lr_decay_at: UnitFloat = 0.775  # fraction of training after which lr drops (62 of 80 epochs)
+    lr_after: NonNegFloat = 1e-4
+    pretext_weight: NonNegFloat = 1.0  # α₂; the prediction loss has α₁ = 1
     #: fixed: prediction + pretext_weight · Σ pretext losses; uncertainty: learned
     #: homoscedastic-uncertainty weights (Kendall, Gal & Cipolla 2018), one log-variance s per
     #: loss (prediction included): Σ exp(−s)·L + s.
     pretext_weighting: Literal["fixed", "uncertainty"] = "fixed"
-    seed: int = 0
+    seed: Seed = 0
     device: Device = "auto"
     amp: bool = False  # bfloat16/float16 autocast on CUDA
-    num_workers: int = 1  # DataLoader worker processes per training process
+    num_workers: NonNegInt = 1  # DataLoader worker processes per training process
     rotation: Rotation = "none"
     #: Train on exactly this fraction of the train split: one fixed subset chosen by seq id,
     #: the same for every seed (the paper's "25 % of train" is 0.25).
@@ -257,10 +306,10 @@ class TrainParams:
     #: straight2x: maintain-speed scenes twice as frequent as each other maneuver class (the
     #: paper's imbalanced training; needs the maneuver labels).
     maneuver_balance: ManeuverBalance = "none"
-    checkpoint_every: int = 100  # steps
-    log_every: int = 20  # steps
-    val_every: int = 0  # steps between validation passes; 0 = only at the end
-    threads: int = 0  # torch intra-op threads per process; 0 = torch default
+    checkpoint_every: NonNegInt = 100  # steps
+    log_every: NonNegInt = 20  # steps
+    val_every: NonNegInt = 0  # steps between validation passes; 0 = only at the end
+    threads: NonNegInt = 0  # torch intra-op threads per process; 0 = torch default
     #: pretrain: initialise the map encoder from the `pretrain` stage's lane-masking model (the
     #: paper's final recipe, with `rotation: discrete12`); none: random initialisation.
     init_map: Literal["none", "pretrain"] = "none"
@@ -284,13 +333,13 @@ class PretrainParams:
     out: str = "data/pretrain"
     #: Optimiser steps; 0 = no pretraining: the stage writes an untrained placeholder in seconds
     #: (and `train.init_map: pretrain` refuses it).
-    steps: int = 0
-    batch_size: int = 32
-    lr: float = 1e-3
-    lr_decay_at: float = 0.775
-    lr_after: float = 1e-4
-    pretext_weight: float = 1.0
-    seed: int = 0
+    steps: NonNegInt = 0
+    batch_size: PosInt = 32
+    lr: PosFloat = 1e-3
+    lr_decay_at: UnitFloat = 0.775
+    lr_after: NonNegFloat = 1e-4
+    pretext_weight: NonNegFloat = 1.0
+    seed: Seed = 0
     rotation: Rotation = "none"
     mask: MaskParams = field(default_factory=MaskParams)
 
@@ -304,12 +353,12 @@ class EvaluateParams:
     """`evaluate`: Argoverse metrics on val (docs/method.md#metrics), forecasts, figure."""
 
     out: str = "results/evaluate"
-    batch_size: int = 32
+    batch_size: PosInt = 32
     noise_sigma: float = 0.0  # docs/method.md#validation-noise; 0 = off
     noise_target: NoiseTarget = "agents"
     noise_prob: float = 0.25  # probability an agent track / lane node is perturbed
     figure_scenes: int = 4
-    seed: int = 0
+    seed: Seed = 0
     city: CityName | None = None  # score this city's validation scenes only
     #: difficult: only turning and lane-changing scenes (by maneuver pseudo-label);
     #: difficult_truth: the same by the synthetic generator's ground truth.
@@ -365,7 +414,15 @@ class Params:
 
 
 def _check_scalar(hint: Any, value: Any, where: str) -> Any:
-    """Accept `value` for a scalar field annotated `hint` (int, float, str, bool, or `X | None`)."""
+    """Accept `value` for a scalar field annotated `hint` (int, float, str, bool, or `X | None`,
+    a `Range`-annotated number); a float must be finite."""
+    if typing.get_origin(hint) is Annotated:
+        base, *marks = typing.get_args(hint)
+        value = _check_scalar(base, value, where)
+        for mark in marks:
+            if isinstance(mark, Range):
+                mark.check(value, where)
+        return value
     if typing.get_origin(hint) is tuple:
         items = typing.get_args(hint)
         if len(items) == 2 and items[1] is Ellipsis:  # tuple[X, ...]: a list of any length
@@ -381,6 +438,12 @@ def _check_scalar(hint: Any, value: Any, where: str) -> Any:
     if value is None and type(None) in args:
         return None
     for t in args:
+        if typing.get_origin(t) is Annotated:  # `Range`-annotated number | None
+            base = typing.get_args(t)[0]
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and (
+                    base is float or type(value) is base):
+                return _check_scalar(t, value, where)
+            continue
         if typing.get_origin(t) is tuple and isinstance(value, (list, tuple)):
             return _check_scalar(t, value, where)
         if typing.get_origin(t) is Literal:
@@ -388,6 +451,8 @@ def _check_scalar(hint: Any, value: Any, where: str) -> Any:
                 return value
             continue
         if t is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise ConfigError(f"{where}: expected a finite number, got {value!r}")
             return float(value)
         if t in (int, str, bool) and type(value) is t:
             return value
@@ -396,6 +461,8 @@ def _check_scalar(hint: Any, value: Any, where: str) -> Any:
 
 def _type_name(t: Any) -> str:
     """`a | b` for a Literal, `a list of (…)` for `tuple[X, ...]`, else the type's name."""
+    if typing.get_origin(t) is Annotated:
+        return _type_name(typing.get_args(t)[0])
     if typing.get_origin(t) is Literal:
         return " | ".join(map(str, typing.get_args(t)))
     items = typing.get_args(t)
@@ -409,7 +476,7 @@ def _build(cls: type[T], raw: Any, where: str) -> T:
         raw = {}
     if not isinstance(raw, dict):
         raise ConfigError(f"{where}: expected a mapping, got {type(raw).__name__}")
-    hints = typing.get_type_hints(cls)
+    hints = typing.get_type_hints(cls, include_extras=True)
     unknown = sorted(set(raw) - set(hints))
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {', '.join(map(str, unknown))}")
@@ -426,12 +493,9 @@ def _build(cls: type[T], raw: Any, where: str) -> T:
 def load_params(path: str | Path = "params.yaml") -> Params:
     """Read `params.yaml`; a missing file gives the built-in defaults."""
     p = Path(path)
-    if not p.exists():
+    if not p.exists() and not p.is_symlink():
         return Params()
-    try:
-        raw = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{p}: not valid YAML ({exc})") from None
+    raw = read_yaml(p) or {}
     try:
         return _build(Params, raw, str(p))
     except ConfigError as exc:  # a section's own check (__post_init__) names no file

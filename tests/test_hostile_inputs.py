@@ -10,16 +10,20 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
+import math
 import pickle
 import re
 import tarfile
+import typing
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ssl_lanes.cli import main
-from ssl_lanes.errors import DataError, MapError
+from ssl_lanes.errors import ConfigError, DataError, MapError
+from ssl_lanes.params import Params, load_params
 from ssl_lanes.pipeline.argoverse import forecasting as fc
 from ssl_lanes.pipeline.argoverse import map_files as mf
 from ssl_lanes.pipeline.constants import MAP_DIR, SPLIT_DIRS, SPLIT_TARBALLS
@@ -435,3 +439,90 @@ def test_malformed_exp_show_document_is_one_line(tmp_path: Path,
     code = main(["--params", str(tmp_path / "none.yaml"), *SHOW, "--from-json", str(path)])
     line = _one_error_line(capsys, code, f"{path}: ", needle)
     assert line.startswith(f"ssl-lanes table: error: {path}: "), line
+
+
+@pytest.mark.parametrize(("content", "needle"), [
+    (b"train:\n  lr: 0.1 # \xff\n", "not UTF-8 text (byte 0xff at offset 19)"),
+    (NESTED_YAML.replace("rows", "train").encode(), "nested too deeply"),
+    (("train: " + "{a: " * 80 + "1" + "}" * 80 + "\n").encode(), "nested too deeply"),
+    (None, "is a folder, not a file"),
+], ids=["not-utf8", "recursion", "depth-80", "folder"])
+def test_unreadable_params_file_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                            content: bytes | None, needle: str) -> None:
+    path = tmp_path / "params.yaml"
+    if content is None:
+        path.mkdir()
+    else:
+        path.write_bytes(content)
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        load_params(path)
+    code = main(["--params", str(path), "validate", str(tmp_path)])
+    _one_error_line(capsys, code, f"{path}: ", needle)
+
+
+def _numeric_fields(cls: type, prefix: str = "") -> list[tuple[str, type]]:
+    """(dotted key, int or float) of every number field of the params, nested sections too;
+    tuples of numbers as their item type."""
+    out = []
+    for name, hint in typing.get_type_hints(cls).items():
+        if dataclasses.is_dataclass(hint):
+            out += _numeric_fields(hint, f"{prefix}{name}.")
+            continue
+        args = typing.get_args(hint) if typing.get_origin(hint) is not tuple else ()
+        kinds = {t for t in (hint, *args, *typing.get_args(hint)) if t in (int, float)}
+        if kinds:
+            out.append((f"{prefix}{name}", float if float in kinds else int))
+    return out
+
+
+NUMERIC = _numeric_fields(Params)
+
+
+def test_every_number_field_is_listed() -> None:
+    keys = {k for k, _ in NUMERIC}
+    assert {"train.lr", "train.epochs", "train.seed", "synth.seed", "preprocess.workers",
+            "preprocess.pred_range", "pretrain.mask.ratio", "evaluate.noise_sigma",
+            "model.num_preds", "loss.cls_weight", "maneuver_labels.n_init"} <= keys
+    assert len(NUMERIC) > 70
+
+
+@pytest.mark.parametrize(("key", "kind"), NUMERIC, ids=[k for k, _ in NUMERIC])
+def test_a_nonsense_number_is_one_error_naming_file_and_key(tmp_path: Path, key: str,
+                                                            kind: type) -> None:
+    """NaN, ±inf and (every number field means a count, size, weight, rate, distance, angle,
+    fraction or seed) negative values are refused when params.yaml is read; a pred_range item
+    may be negative."""
+    path = tmp_path / "params.yaml"
+    *sections, name = key.split(".")
+    is_tuple = key == "preprocess.pred_range"
+    bad = [math.nan, math.inf, -math.inf] + ([] if is_tuple else [-1 if kind is int else -1.0])
+    for value in bad:
+        leaf = [-100.0, 100.0, -100.0, value] if is_tuple else value
+        doc: dict = {name: leaf}
+        for section in reversed(sections):
+            doc = {section: doc}
+        path.write_text(json.dumps(doc))  # JSON is YAML; NaN and Infinity read as .nan, .inf
+        path.write_text(path.read_text().replace("-Infinity", "-.inf").replace(
+            "Infinity", ".inf").replace("NaN", ".nan"))
+        with pytest.raises(ConfigError) as err:
+            load_params(path)
+        msg = str(err.value)
+        assert msg.startswith(f"{path}: ") and name in msg and "\n" not in msg, (value, msg)
+
+
+@pytest.mark.parametrize(("text", "needle"), [
+    ("train:\n  epochs: .nan\n", "train: epochs: expected a finite number, got nan"),
+    ("train:\n  epochs: .inf\n", "train: epochs: expected a finite number, got inf"),
+    ("train:\n  lr: .nan\n", "train: lr: expected a finite number, got nan"),
+    ("train:\n  lr: 0\n", "train: lr: expected a value > 0, got 0.0"),
+    ("train:\n  seed: -1\n", "train: seed: expected a value in [0, 4294967295], got -1"),
+    ("synth:\n  seed: -1\n", "synth: seed: expected a value in [0, 4294967295], got -1"),
+    ("preprocess:\n  workers: -1\n", "preprocess: workers: expected a value >= 0, got -1"),
+    ("preprocess:\n  pred_range: [100, -100, -100, 100]\n", "x_min < x_max"),
+])
+def test_the_reported_values_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                         text: str, needle: str) -> None:
+    path = tmp_path / "params.yaml"
+    path.write_text(text)
+    code = main(["--params", str(path), "validate", str(tmp_path)])
+    _one_error_line(capsys, code, f"{path}: ", needle)
