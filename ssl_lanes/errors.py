@@ -29,6 +29,11 @@ class MapError(DataError):
     """
 
 
+class OutputError(DataError):
+    """An output cannot be written where it was asked for: a folder stands at a file output's
+    path, or a file where one of its parent folders must be."""
+
+
 class ConfigError(SSLLanesError):
     """params.yaml or a command-line option is invalid."""
 

@@ -34,11 +34,33 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
-from .errors import OutputBusy
+from .errors import OutputBusy, OutputError
 
 #: Environment variable naming a point at which the process kills itself with SIGKILL (tests
 #: inject faults with it; see `failpoint`).
 FAILPOINT_ENV = "SSL_LANES_FAILPOINT"
+
+
+def make_parent(path: str | Path) -> Path:
+    """Create the parent folders of output `path`; `OutputError` (one line) when a file stands
+    where one of them must be."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        blocker = next((a for a in reversed(path.parents) if a.exists() and not a.is_dir()),
+                       path.parent)
+        raise OutputError(path, f"cannot write it: {blocker} is a file, not a folder") from None
+    return path
+
+
+def file_output(path: str | Path) -> Path:
+    """`path` checked as a file output: `OutputError` when it is a folder or a file stands where
+    one of its parent folders must be; the parents are created."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(path, "is a folder; name a file to write")
+    return make_parent(path)
 
 
 def temp_path(path: Path) -> Path:
@@ -51,8 +73,7 @@ class AtomicFile:
     `commit()` or removed by `abort()`; until then `path` keeps its old content, if any."""
 
     def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = file_output(path)
         self.tmp = temp_path(self.path)
         # "xb": unlike mkstemp, honours the umask (no 0600 files)
         self.file: BinaryIO = open(self.tmp, "xb")  # noqa: SIM115 - closed by commit / abort
@@ -158,8 +179,7 @@ def output_lock(path: str | Path) -> Iterator[Path]:
     Raises `OutputBusy` naming the holder (pid, host, start time, command) when another process
     holds it. Without `fcntl` (Windows) the block runs unlocked.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path = make_parent(path)
     lock = path.with_name(f".{path.name}.lock")
     try:
         import fcntl

@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 
 from ssl_lanes.cli import main
-from ssl_lanes.errors import ConfigError, DataError, MapError
+from ssl_lanes.errors import ConfigError, DataError, MapError, OutputError
+from ssl_lanes.files import atomic_write_bytes
 from ssl_lanes.params import Params, load_params
 from ssl_lanes.pipeline.argoverse import forecasting as fc
 from ssl_lanes.pipeline.argoverse import map_files as mf
@@ -439,6 +440,27 @@ def test_malformed_exp_show_document_is_one_line(tmp_path: Path,
     code = main(["--params", str(tmp_path / "none.yaml"), *SHOW, "--from-json", str(path)])
     line = _one_error_line(capsys, code, f"{path}: ", needle)
     assert line.startswith(f"ssl-lanes table: error: {path}: "), line
+
+
+def test_output_under_a_file_or_onto_a_folder_is_one_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "file").write_text("keep\n")
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "folder" / "inside").write_text("keep\n")
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    base = ["--params", str(tmp_path / "none.yaml")]
+    file = tmp_path / "file"
+    for out, needle in ((file / "t.md", f"cannot write it: {file} is a file, not a folder"),
+                        (file / "a" / "t.md", f"cannot write it: {file} is a file, not a folder"),
+                        (tmp_path / "folder", "is a folder; name a file to write")):
+        code = main([*base, *SHOW, "--from-json", str(EXP_SHOW), "-o", str(out)])
+        _one_error_line(capsys, code, str(out), needle)
+        code = main([*base, "submit", "--model", str(tmp_path / "none.pt"), "--out", str(out)])
+        _one_error_line(capsys, code, str(out), needle)  # before the model is even read
+        with pytest.raises(OutputError, match=re.escape(needle)):
+            atomic_write_bytes(out, b"x")  # what every writer goes through
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+    assert (tmp_path / "file").read_text() == "keep\n"
 
 
 @pytest.mark.parametrize(("content", "needle"), [

@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 import torch
 
 from ssl_lanes.errors import DataError
-from ssl_lanes.files import atomic_write, output_lock
+from ssl_lanes.files import atomic_write, file_output, output_lock
 
 from ..pipeline.argoverse2.scenario import PRED_STEPS
 from ..pipeline.shards import iter_scenes, shard_paths
@@ -106,6 +106,6 @@ def write_submission(model: SSLLanesNet, shard_dir: str | Path, out: str | Path,
 def run_submission(model_path: str | Path, shard_dir: str | Path, out: str | Path,
                    batch_size: int = 32, device: str | torch.device = "cpu") -> Path:
     """`write_submission` of the exported model at `model_path`, holding `out`'s lock."""
-    with output_lock(out):
+    with output_lock(file_output(out)):
         return write_submission(load_model(model_path, device), shard_dir, out, batch_size,
                                 device)
