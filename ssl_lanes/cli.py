@@ -128,7 +128,7 @@ def _cmd_table(args: argparse.Namespace, params: Params) -> int:
         print(tables.describe(tables.list_specs(args.tables)), end="")
         return 0
     spec = tables.find_spec(args.name, args.tables)
-    if args.rows:
+    if args.rows is not None:
         spec = tables.select_rows(spec, [n.strip() for n in args.rows.split(",") if n.strip()])
     if args.table_command == "run":
         return tables.run_table(spec, args.seeds, args.set or [], args.jobs)

@@ -186,6 +186,8 @@ def select_rows(spec: TableSpec, names: Sequence[str]) -> TableSpec:
     """The spec with only the named rows, plus the reference rows their Δ is measured against
     (so a subset still renders its Δ), in the spec's order."""
     known = {r.name for r in spec.rows}
+    if not names:
+        raise ConfigError(f"{spec.path}: --rows names no row (rows: {', '.join(sorted(known))})")
     unknown = [n for n in names if n not in known]
     if unknown:
         raise ConfigError(f"{spec.path}: no row {unknown[0]!r} (rows: {', '.join(sorted(known))})")

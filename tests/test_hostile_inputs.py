@@ -548,3 +548,17 @@ def test_the_reported_values_are_refused(tmp_path: Path, capsys: pytest.CaptureF
     path.write_text(text)
     code = main(["--params", str(path), "validate", str(tmp_path)])
     _one_error_line(capsys, code, f"{path}: ", needle)
+
+
+# --- 9. --rows must name a row -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("rows", [",", "", " , "])
+def test_rows_naming_no_row_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                        rows: str) -> None:
+    for command in ("show", "run"):
+        argv = ["table", "--tables", str(REPO / "tables"), command, "pretext", "--rows", rows]
+        if command == "show":
+            argv += ["--from-json", str(EXP_SHOW)]
+        code = main(["--params", str(tmp_path / "none.yaml"), *argv])
+        _one_error_line(capsys, code, "pretext.yaml: --rows names no row (rows: baseline, ")
