@@ -253,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     validate = sub.add_parser("validate", help="check a dataset root (Argoverse v1 or 2)")
     validate.add_argument("root", nargs="?", help="dataset root (default: params data.root)")
-    validate.set_defaults(func=_cmd_validate)
+    validate.set_defaults(func=_cmd_validate, exit_at_once=True)
 
     table = sub.add_parser("table", help="the paper's tables (tables/*.yaml) as DVC experiments")
     table.add_argument("--tables", default="tables", help="spec folder (default: ./tables)")
@@ -294,8 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def _dispatch(args: argparse.Namespace) -> int:
     try:
         return args.func(args, load_params(args.params))
     except SSLLanesError as exc:
@@ -306,5 +305,33 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; its exit code (errors of the project's types: one line, 2)."""
+    return _dispatch(build_parser().parse_args(argv))
+
+
+def run(argv: Sequence[str] | None = None) -> typing.NoReturn:
+    """The `ssl-lanes` program: `main`, then end the process with the command's exit code.
+
+    `validate` ends it with `os._exit` once stdout and stderr are flushed. Its readers leave
+    pyarrow's native threads running (the signal-receiving thread that pyarrow's CSV reader
+    starts, the jemalloc and thread-pool workers), and a normal interpreter exit runs libarrow's
+    C++ static destructors while they are alive: now and then that ends in `std::terminate`
+    (`terminate called without an active exception`, SIGABRT, exit -6 instead of 1;
+    apache/arrow#34314). `validate` writes nothing and starts no child process, so there is
+    nothing left to finalize once its report is printed; skipping the teardown skips the race.
+    """
+    args = build_parser().parse_args(argv)
+    code = _dispatch(args)
+    if not getattr(args, "exit_at_once", False):
+        sys.exit(code)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more can be said
+            code = code or 1
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -14,6 +14,8 @@ import json
 import math
 import pickle
 import re
+import subprocess
+import sys
 import tarfile
 import typing
 from pathlib import Path
@@ -368,6 +370,52 @@ def test_utf8_bom_before_header_is_accepted(dataset_root: Path, tmp_path: Path, 
             assert (seq.city, seq.track_ids) == (ref.city, ref.track_ids)
     res = run_both(dataset_root, tmp_path, capsys, "train")
     assert (res.validate_code, res.preprocess_code) == (0, 0), res.preprocess_err
+
+
+# --- 7. validate ends with its own exit code ------------------------------------------------------
+
+
+def _bad_map_root(dataset_root: Path) -> Path:
+    xml = mf.map_paths(dataset_root / MAP_DIR, City.PIT)[0]
+    xml.write_bytes(xml.read_bytes()[:-100])
+    return dataset_root
+
+
+#: `ssl-lanes validate ROOT` with an exit handler that aborts the process (as a C++ static
+#: destructor that meets a live pyarrow thread does): only a process that skips the runtime's
+#: teardown still ends with validate's own exit code.
+ABORT_AT_EXIT = """
+import ctypes, sys
+libc = ctypes.CDLL(None)
+libc.__cxa_atexit(ctypes.cast(libc.abort, ctypes.c_void_p), None, None)
+from ssl_lanes.cli import run
+run(["validate", sys.argv[1]])
+"""
+
+
+def test_validate_exit_skips_the_teardown_that_aborts(dataset_root: Path) -> None:
+    root = _bad_map_root(dataset_root)
+    res = subprocess.run([sys.executable, "-c", ABORT_AT_EXIT, str(root)], capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 1, res.stderr
+    assert res.stdout.rstrip().endswith("FAILED: 1 problem(s)") and "malformed XML" in res.stdout
+    pyproject = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text()
+    assert 'ssl-lanes = "ssl_lanes.cli:run"' in pyproject  # the program is `run`, not `main`
+
+
+@pytest.mark.slow
+def test_validate_of_a_bad_map_never_aborts(dataset_root: Path) -> None:
+    """60 runs of the real program on a root with one truncated map: exit 1 every time."""
+    root = _bad_map_root(dataset_root)
+    exe = Path(sys.executable).with_name("ssl-lanes")
+    cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "ssl_lanes.cli"]
+    codes = []
+    for _ in range(60):
+        res = subprocess.run([*cmd, "validate", str(root)], capture_output=True, text=True,
+                             timeout=300)
+        assert "terminate called" not in res.stderr, res.stderr
+        codes.append(res.returncode)
+    assert codes == [1] * 60
 
 
 # --- 8. the user's own files: one line, never a traceback -----------------------------------------
