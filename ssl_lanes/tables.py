@@ -8,7 +8,9 @@ the paper prints them (miss rates in percent; the spec's `percent` list names th
   `dvc exp run --temp` (one at a time; the workspace is untouched), or with `--jobs J > 1` the
   first one that way and the rest through `dvc exp run --queue` + `dvc queue start -j J`. The
   first experiment computes the data stages; the others restore them from DVC's run-cache.
-  Experiments already present on the current commit with the same params are not re-run.
+  Experiments already present on the current commit with the same params are not re-run. An
+  experiment DVC still lists as running but whose processes are dead (a killed `table run` or
+  `dvc exp run`) is cleaned up (`recover_stale`) and run again.
 - `render_table`: mean ± std over seeds per row and metric from a `dvc exp show --json`
   document, the paper's number beside it, and Δ against the row's reference row with a 95 %
   t interval paired by seed.
@@ -23,6 +25,7 @@ import json
 import math
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -35,6 +38,7 @@ from typing import Any, TextIO
 import yaml
 
 from .errors import ConfigError, SSLLanesError
+from .files import atomic_write_bytes, pid_alive
 from .params import load_params
 from .user_files import expect, read_json, read_yaml
 
@@ -44,6 +48,8 @@ TABLES_DIR = "tables"
 PARAMS_FILE = "params.yaml"
 #: Where `run_table` keeps each experiment's full DVC output (git-ignored by DVC).
 LOG_DIR = ".dvc/tmp/ssl-lanes-tables"
+#: DVC's experiment temp folder (temp workspaces, run info).
+EXPS_TMP = ".dvc/tmp/exps"
 
 _SPEC_KEYS = {"title", "description", "source", "metrics", "percent", "reference", "rows"}
 _ROW_KEYS = {"name", "label", "set", "paper", "reference", "note"}
@@ -274,6 +280,7 @@ class ExpRecord:
     params: dict
     metrics: dict[str, float] | None  # evaluate metrics; None when missing or failed
     state: str  # done | queued | running | failed
+    executor: str = ""  # where a queued or running one runs: tempdir | dvc-task | workspace
 
 
 def _mapping(value: Any, where: str) -> dict:
@@ -322,7 +329,8 @@ def parse_exp_show(doc: Any, where: str = "dvc exp show --json") -> dict[str, Ex
             out[name] = ExpRecord(name=name, rev=str(rev.get("rev")),
                                   baseline=str(entry.get("rev")),
                                   baseline_name=str(entry.get("name") or ""),
-                                  params=params, metrics=metrics, state=state)
+                                  params=params, metrics=metrics, state=state,
+                                  executor=str(executor.get("name") or ""))
     return out
 
 
@@ -657,13 +665,105 @@ def pending(planned: Sequence[Planned], existing: dict[str, ExpRecord], head: st
             e = None
         if e is not None and e.metrics is not None and e.params == p.params:
             continue
-        if e is not None and e.state in ("queued", "running"):
-            raise ConfigError(f"experiment {p.name} is {e.state} in the DVC queue; wait for it "
-                              "or `dvc queue kill` it")
+        if e is not None and e.state == "queued":
+            raise ConfigError(f"experiment {p.name} is queued in the DVC queue; wait for it or "
+                              f"remove it with `dvc queue remove {p.name}`")
+        if e is not None and e.state == "running":
+            how = (f"stop it with `dvc queue kill {p.name}`" if e.executor == "dvc-task" else
+                   "stop the `dvc exp run` that runs it")
+            raise ConfigError(f"experiment {p.name} is running ({e.executor or 'DVC'}); wait "
+                              f"for it or {how}")
         todo.append(p)
         if e is not None and e.state == "done":
             replace.append(p.name)
     return todo, replace
+
+
+def _pid_file(cwd: Path, name: str) -> Path:
+    """Where `run_table` records the pid of the `dvc exp run --temp` running experiment `name`."""
+    return cwd / LOG_DIR / f"{name}.pid"
+
+
+def _temp_run(cwd: Path, rev: str) -> tuple[list[Path], Path | None]:
+    """(run-info folders, temp workspace) that DVC keeps for temp experiment `rev` while it runs.
+
+    `dvc exp run --temp` writes its run info (DVC's `ExecutorInfo` JSON, without a pid) to
+    `.dvc/tmp/exps/{standalone/run,run}/<rev>/<rev>.run` and builds the workspace under
+    `.dvc/tmp/exps/standalone/`; DVC lists the experiment as running while both exist. A
+    workspace outside that folder is never returned (so never removed).
+    """
+    exps = cwd / EXPS_TMP
+    folders = [d for d in (exps / "standalone" / "run" / rev, exps / "run" / rev) if d.is_dir()]
+    root = None
+    for folder in folders:
+        try:
+            info = json.loads((folder / f"{rev}.run").read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(info, dict) and isinstance(info.get("root_dir"), str):
+            root = Path(info["root_dir"]).resolve()
+    if root is not None and (exps / "standalone").resolve() not in root.parents:
+        root = None
+    return folders, root
+
+
+def _live_pids(cwd: Path, name: str, root: Path | None) -> list[int] | None:
+    """Live processes of temp experiment `name`: (Linux) each whose working folder is inside its
+    workspace `root` (DVC and the stage it runs) or whose command line is a `dvc exp run` of that
+    name; elsewhere the pid `run_table` recorded, if alive. None where neither can be read."""
+    try:
+        recorded: int | None = int(_pid_file(cwd, name).read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        recorded = None
+    proc = Path("/proc")
+    if not (proc / "self" / "cwd").exists():  # not Linux
+        return None if recorded is None else [recorded] if pid_alive(recorded) else []
+    pids = []
+    for entry in proc.iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:  # a zombie has no command line and no working folder: it is not running
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+            where = Path(os.readlink(entry / "cwd"))
+        except OSError:
+            continue
+        if (root is not None and (where == root or root in where.parents)) or (
+                b"exp" in argv and b"run" in argv and name.encode() in argv):
+            pids.append(int(entry.name))
+    return sorted(pids)
+
+
+def recover_stale(cwd: str | Path, existing: dict[str, ExpRecord], names: Iterable[str],
+                  head: str) -> tuple[dict[str, ExpRecord], list[str]]:
+    """(`existing` without the dead ones, one line per experiment recovered): each experiment of
+    `names` on commit `head` that DVC lists as running in a temp workspace but whose processes
+    are all dead (its `table run` or `dvc exp run` was killed) has its run info and workspace
+    removed, so it runs again. Raises `ConfigError` with the command that stops one still running.
+    """
+    cwd = Path(cwd)
+    kept, lines = dict(existing), []
+    for name in names:
+        e = existing.get(name)
+        if e is None or e.baseline != head or e.state != "running" or e.executor != "tempdir":
+            continue
+        folders, root = _temp_run(cwd, e.rev)
+        pids = _live_pids(cwd, name, root)
+        if pids is None:
+            raise ConfigError(f"experiment {name} is running in {root or 'a temp workspace'} "
+                              "and its process cannot be checked here; wait for it")
+        if pids:
+            listed = " ".join(map(str, pids))
+            raise ConfigError(f"experiment {name} is running (pid {listed}); wait for it or "
+                              f"stop it with `kill {listed}`")
+        if root is not None:  # the workspace first: without it DVC no longer lists the run
+            shutil.rmtree(root, ignore_errors=True)
+        for folder in folders:
+            shutil.rmtree(folder, ignore_errors=True)
+        _pid_file(cwd, name).unlink(missing_ok=True)
+        del kept[name]
+        lines.append(f"recovered {name}: its dvc exp run is dead (killed?); removed its run "
+                     f"info and temp workspace {root or '(gone)'}")
+    return kept, lines
 
 
 _RAN = re.compile(r"^Running stage '([^']+)'")
@@ -729,11 +829,18 @@ def _head(cwd: Path) -> str:
     return res.stdout.strip()
 
 
-def _run_logged(cmd: list[str], cwd: Path, log: Path) -> int:
+def _run_logged(cmd: list[str], cwd: Path, log: Path, pid_file: Path | None = None) -> int:
+    """Run `cmd` with its output in `log`; its pid in `pid_file` while it runs."""
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as f:
-        return subprocess.run(cmd, cwd=cwd, env=_env(), stdout=f, stderr=subprocess.STDOUT,
-                              stdin=subprocess.DEVNULL).returncode
+        proc = subprocess.Popen(cmd, cwd=cwd, env=_env(), stdout=f, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL)
+        if pid_file is not None:
+            atomic_write_bytes(pid_file, f"{proc.pid}\n".encode())
+        rc = proc.wait()
+    if pid_file is not None:
+        pid_file.unlink(missing_ok=True)
+    return rc
 
 
 def _tail(text: str, n: int = 15) -> str:
@@ -773,8 +880,12 @@ def run_table(spec: TableSpec, seeds: int, extras: Sequence[str] = (), jobs: int
     head = _head(cwd)
     params = read_params_file(cwd / PARAMS_FILE)
     planned = plan_table(spec, seeds, extras, params)
-    todo, replace = pending(planned, parse_exp_show(dvc_exp_show(cwd)), head)
+    existing, recovered = recover_stale(cwd, parse_exp_show(dvc_exp_show(cwd)),
+                                        [p.name for p in planned], head)
+    todo, replace = pending(planned, existing, head)
     progress = _Progress(len(todo), jobs, out)
+    for line in recovered:
+        progress.line(line)
     progress.line(f"table {spec.name}: {len(planned)} experiments ({len(spec.rows)} rows × "
                   f"{seeds} seeds) on {head[:7]}, {len(planned) - len(todo)} up to date, "
                   f"{len(todo)} to run" + (f", {jobs} at a time" if jobs > 1 else ""))
@@ -795,7 +906,7 @@ def run_table(spec: TableSpec, seeds: int, extras: Sequence[str] = (), jobs: int
         cmd = _dvc("exp", "run", "--temp", "-n", p.name)
         for o in p.overrides:
             cmd += ["-S", o]
-        rc = _run_logged(cmd, cwd, logs / f"{p.name}.log")
+        rc = _run_logged(cmd, cwd, logs / f"{p.name}.log", _pid_file(cwd, p.name))
         text = (logs / f"{p.name}.log").read_text(errors="replace")
         progress.finish(p.name, time.monotonic() - t, text, rc == 0)
         if rc != 0:

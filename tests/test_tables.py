@@ -357,25 +357,33 @@ def _progress(out: str) -> list[tuple[str, list[str], list[str]]]:
              [s for s in cached.split(", ") if s != "-"]) for n, ran, cached in lines]
 
 
-@pytest.fixture(scope="module")
-def table_project(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, float]:
-    """A git + DVC copy of the project (its params.yaml as is) after
-    `ssl-lanes table run pretext --seeds 2 -S <E2E_EXTRAS>`: (path, stdout, seconds)."""
+def _make_project(path: Path, extra_specs: dict[str, str] | None = None) -> Path:
+    """A git + DVC copy of the project at `path` (its params.yaml as is, plus `extra_specs`:
+    table name → spec text), committed."""
     if shutil.which("git") is None:
         pytest.skip("git is needed for DVC")
-    path = tmp_path_factory.mktemp("tables") / "project"
-    path.mkdir()
+    path.mkdir(parents=True)
     for name in ("dvc.yaml", "params.yaml", ".dvcignore", "pyproject.toml"):
         shutil.copy(REPO / name, path / name)
     pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
     for code in sorted(set(pyproject["tool"]["setuptools"]["package-dir"].values())) + ["tables"]:
         shutil.copytree(REPO / code, path / code,
                         ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+    for name, text in (extra_specs or {}).items():
+        (path / "tables" / f"{name}.yaml").write_text(text)
     _run(path, "git", "init", "-q")
     _run(path, "dvc", "init", "-q")
     _run(path, "dvc", "config", "core.analytics", "false")
     _run(path, "git", "add", "-A")
     _run(path, "git", "commit", "-qm", "project")
+    return path
+
+
+@pytest.fixture(scope="module")
+def table_project(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, float]:
+    """A git + DVC copy of the project (its params.yaml as is) after
+    `ssl-lanes table run pretext --seeds 2 -S <E2E_EXTRAS>`: (path, stdout, seconds)."""
+    path = _make_project(tmp_path_factory.mktemp("tables") / "project")
     t = time.monotonic()
     out = _run(path, "ssl-lanes", "table", "run", "pretext", "--seeds", "2",
                *[a for x in E2E_EXTRAS for a in ("-S", x)])
@@ -446,6 +454,135 @@ def test_parallel_run_through_the_dvc_queue(table_project: tuple[Path, str, floa
     doc = json.loads(_run(path, sys.executable, "-m", "dvc", "exp", "show", "--json"))
     metrics = fixture_metrics([e for e in doc if e.get("rev") != "workspace"])
     assert metrics["d2i-regression-s0"] == metrics["pretext-d2i-s0"]
+
+
+# ---------------------------------------------------------------------------------------------
+# A killed table run, run again
+
+
+#: Two rows, one seed: the smallest table with a second experiment.
+KILL_SPEC = """title: K
+description: two rows for the kill tests
+metrics: [minADE_6, minFDE_6, MR_6]
+reference: a
+rows:
+  - {name: a, set: [loss.terminal_weight=1]}
+  - {name: b, set: [loss.terminal_weight=0]}
+"""
+KILL_RUN = ("ssl-lanes", "table", "run", "k", "--seeds", "1",
+            *[a for x in E2E_EXTRAS for a in ("-S", x)])
+
+
+def _metrics(path: Path) -> dict[str, dict[str, float]]:
+    doc = json.loads(_run(path, sys.executable, "-m", "dvc", "exp", "show", "--json"))
+    return fixture_metrics([e for e in doc if e.get("rev") != "workspace"])
+
+
+def _start(path: Path) -> subprocess.Popen:
+    """`ssl-lanes table run k` in a process group of its own (as a shell runs a command)."""
+    return subprocess.Popen(KILL_RUN, cwd=path, env=_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+def _wait_for(path: Path, exp: str, pattern: str, proc: subprocess.Popen,
+              timeout: float = 1800) -> None:
+    """Until the DVC output of experiment `exp` shows `pattern` (a stage has started)."""
+    log = path / tables.LOG_DIR / f"{exp}.log"
+    t = time.monotonic()
+    while time.monotonic() - t < timeout:
+        if log.is_file() and re.search(pattern, log.read_text(errors="replace"), re.M):
+            return
+        assert proc.poll() is None, f"table run ended before {exp}: {pattern}:\n" + (
+            proc.stdout.read() if proc.stdout else "")
+        time.sleep(0.2)
+    raise AssertionError(f"{exp} never showed {pattern!r}")
+
+
+def _kill_group(proc: subprocess.Popen) -> None:
+    """SIGKILL the table run's whole process group, and wait until every member is gone."""
+    os.killpg(proc.pid, 9)
+    proc.wait(timeout=60)
+    t = time.monotonic()
+    while time.monotonic() - t < 60:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.2)
+    raise AssertionError("processes of the killed table run are still alive")
+
+
+def _temp_workspaces(path: Path) -> list[Path]:
+    """DVC's temp experiment workspaces (`dvc exp run --temp`) present in the project."""
+    root = path / tables.EXPS_TMP / "standalone"
+    return sorted(p for p in root.iterdir() if p.name != "run") if root.is_dir() else []
+
+
+@pytest.mark.slow
+def test_killed_table_run_is_run_again(tmp_path: Path) -> None:
+    """`table run` killed in preprocess, in train (its `dvc exp run` only) and in the second
+    experiment's evaluate: each rerun removes the dead run DVC still lists as running and goes
+    on, and the table ends with the metrics of a run never interrupted. A run with a live
+    process is refused, and the command the message names stops it."""
+    ref = _make_project(tmp_path / "reference", {"k": KILL_SPEC})
+    path = _make_project(tmp_path / "killed", {"k": KILL_SPEC})
+    _run(ref, *KILL_RUN)
+    expected = _metrics(ref)
+    assert sorted(expected) == ["k-a-s0", "k-b-s0"]
+
+    # 1. kill -9 of the process group while the first experiment preprocesses.
+    proc = _start(path)
+    _wait_for(path, "k-a-s0", r"^Running stage 'preprocess@", proc)
+    _kill_group(proc)
+    doc = json.loads(_run(path, sys.executable, "-m", "dvc", "exp", "show", "--json"))
+    assert tables.parse_exp_show(doc)["k-a-s0"].state == "running"  # what DVC still believes
+    [workspace] = _temp_workspaces(path)
+
+    # 2. A process still working in the experiment's workspace (a stage that outlived its
+    # `dvc exp run`) makes it a running experiment: refused, with a command that stops it.
+    stray = subprocess.Popen(["sleep", "600"], cwd=workspace)
+    res = subprocess.run(KILL_RUN, cwd=path, env=_env(), capture_output=True, text=True)
+    assert res.returncode == 2 and res.stdout == "", res
+    [line] = res.stderr.splitlines()
+    assert line == (f"ssl-lanes table: error: experiment k-a-s0 is running (pid {stray.pid}); "
+                    f"wait for it or stop it with `kill {stray.pid}`")
+    command = re.search(r"`([^`]+)`$", line).group(1)
+    subprocess.run(command, shell=True, check=True)
+    assert stray.wait(timeout=30) == -15
+    assert workspace.is_dir()  # nothing was removed while it ran
+
+    # 3. Rerun: recovered; then its `dvc exp run` alone is killed (with what it runs) in train.
+    proc = _start(path)
+    _wait_for(path, "k-a-s0", r"^Running stage 'train'", proc)
+    import psutil  # a DVC dependency
+
+    child = psutil.Process(int((path / tables.LOG_DIR / "k-a-s0.pid").read_text()))
+    victims = [child, *child.children(recursive=True)]
+    for victim in victims:
+        victim.kill()
+    psutil.wait_procs(victims, timeout=60)
+    out = proc.communicate(timeout=600)[0]
+    assert proc.returncode == 1, out
+    assert re.search(r"^\[[\d:]+\] recovered k-a-s0: its dvc exp run is dead", out, re.M), out
+    assert "k-a-s0 failed (killed by signal 9)" in out, out
+    assert not workspace.exists()
+
+    # 4. Rerun: recovered again; the first experiment finishes, the second is killed (the whole
+    # process group) in evaluate.
+    proc = _start(path)
+    _wait_for(path, "k-b-s0", r"^Running stage 'evaluate'", proc)
+    _kill_group(proc)
+    assert "finished 1/2 k-a-s0" in proc.stdout.read()
+
+    # 5. The last rerun recovers k-b-s0, keeps k-a-s0 and completes the table.
+    out = _run(path, *KILL_RUN)
+    assert "recovered k-b-s0" in out and "1 up to date, 1 to run" in out, out
+    assert [n for n, _, _ in _progress(out)] == ["k-b-s0"], out
+    assert _metrics(path) == expected
+    assert _temp_workspaces(path) == []
+    doc = json.loads(_run(path, sys.executable, "-m", "dvc", "exp", "show", "--json"))
+    assert {e.state for e in tables.parse_exp_show(doc).values()} == {"done"}
+    assert "2 up to date, 0 to run" in _run(path, *KILL_RUN)
 
 
 def test_forest_plot_draws_the_paired_differences(tmp_path: Path,
