@@ -13,6 +13,7 @@ stages:
       - ssl_lanes/errors.py
       - ssl_lanes/files.py
       - ssl_lanes/params.py
+      - ssl_lanes/user_files.py
       - pipeline/__init__.py
       - pipeline/arrays.py
       - pipeline/constants.py
@@ -38,6 +39,7 @@ stages:
         - ssl_lanes/errors.py
         - ssl_lanes/files.py
         - ssl_lanes/params.py
+        - ssl_lanes/user_files.py
         - pipeline/__init__.py
         - pipeline/arrays.py
         - pipeline/constants.py
@@ -77,6 +79,7 @@ stages:
       - ssl_lanes/errors.py
       - ssl_lanes/files.py
       - ssl_lanes/params.py
+      - ssl_lanes/user_files.py
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py
@@ -108,6 +111,7 @@ stages:
       - ssl_lanes/errors.py
       - ssl_lanes/files.py
       - ssl_lanes/params.py
+      - ssl_lanes/user_files.py
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py
@@ -153,6 +157,7 @@ stages:
       - ssl_lanes/errors.py
       - ssl_lanes/files.py
       - ssl_lanes/params.py
+      - ssl_lanes/user_files.py
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py
@@ -204,6 +209,7 @@ stages:
       - ssl_lanes/errors.py
       - ssl_lanes/files.py
       - ssl_lanes/params.py
+      - ssl_lanes/user_files.py
       - pipeline/__init__.py
       - pipeline/constants.py
       - pipeline/types.py

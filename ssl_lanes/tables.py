@@ -8,7 +8,9 @@ the paper prints them (miss rates in percent; the spec's `percent` list names th
   `dvc exp run --temp` (one at a time; the workspace is untouched), or with `--jobs J > 1` the
   first one that way and the rest through `dvc exp run --queue` + `dvc queue start -j J`. The
   first experiment computes the data stages; the others restore them from DVC's run-cache.
-  Experiments already present on the current commit with the same params are not re-run.
+  Experiments already present on the current commit with the same params are not re-run. An
+  experiment DVC still lists as running but whose processes are dead (a killed `table run` or
+  `dvc exp run`) is cleaned up (`recover_stale`) and run again.
 - `render_table`: mean ± std over seeds per row and metric from a `dvc exp show --json`
   document, the paper's number beside it, and Δ against the row's reference row with a 95 %
   t interval paired by seed.
@@ -23,6 +25,7 @@ import json
 import math
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -35,7 +38,9 @@ from typing import Any, TextIO
 import yaml
 
 from .errors import ConfigError, SSLLanesError
+from .files import atomic_write_bytes, pid_alive
 from .params import load_params
+from .user_files import expect, read_json, read_yaml
 
 #: Spec folder, relative to the project root (the folder holding dvc.yaml and params.yaml).
 TABLES_DIR = "tables"
@@ -43,6 +48,8 @@ TABLES_DIR = "tables"
 PARAMS_FILE = "params.yaml"
 #: Where `run_table` keeps each experiment's full DVC output (git-ignored by DVC).
 LOG_DIR = ".dvc/tmp/ssl-lanes-tables"
+#: DVC's experiment temp folder (temp workspaces, run info).
+EXPS_TMP = ".dvc/tmp/exps"
 
 _SPEC_KEYS = {"title", "description", "source", "metrics", "percent", "reference", "rows"}
 _ROW_KEYS = {"name", "label", "set", "paper", "reference", "note"}
@@ -111,12 +118,7 @@ def _str_list(value: Any, where: str) -> tuple[str, ...]:
 def load_spec(path: str | Path) -> TableSpec:
     """Parse and check one spec file; every problem is a `ConfigError` naming the file."""
     path = Path(path)
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})".replace("\n", " ")) from None
+    raw = read_yaml(path)
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     unknown = sorted(set(raw) - _SPEC_KEYS)
@@ -166,6 +168,8 @@ def load_spec(path: str | Path) -> TableSpec:
     if len(set(names)) != len(names):
         raise ConfigError(f"{path}: row names must be distinct")
     reference = raw.get("reference")
+    if reference is not None and not isinstance(reference, str):
+        raise ConfigError(f"{path}: reference must be a row name, got {reference!r}")
     refs = {r.reference for r in rows if r.reference} | ({reference} if reference else set())
     if not refs:
         raise ConfigError(f"{path}: name a reference row (table-level or per row) for Δ")
@@ -188,6 +192,8 @@ def select_rows(spec: TableSpec, names: Sequence[str]) -> TableSpec:
     """The spec with only the named rows, plus the reference rows their Δ is measured against
     (so a subset still renders its Δ), in the spec's order."""
     known = {r.name for r in spec.rows}
+    if not names:
+        raise ConfigError(f"{spec.path}: --rows names no row (rows: {', '.join(sorted(known))})")
     unknown = [n for n in names if n not in known]
     if unknown:
         raise ConfigError(f"{spec.path}: no row {unknown[0]!r} (rows: {', '.join(sorted(known))})")
@@ -198,7 +204,7 @@ def select_rows(spec: TableSpec, names: Sequence[str]) -> TableSpec:
 
 def find_spec(name: str, tables_dir: str | Path = TABLES_DIR) -> TableSpec:
     path = Path(tables_dir) / f"{name}.yaml"
-    if not path.is_file():
+    if not path.exists():
         known = ", ".join(p.stem for p in sorted(Path(tables_dir).glob("*.yaml"))) or "none"
         raise ConfigError(f"{path}: no such table (known: {known})")
     return load_spec(path)
@@ -209,10 +215,17 @@ def find_spec(name: str, tables_dir: str | Path = TABLES_DIR) -> TableSpec:
 
 
 def read_params_file(path: str | Path) -> dict:
-    """params.yaml as DVC reads it (the form `dvc exp show --json` reports)."""
+    """params.yaml as DVC reads it (the form `dvc exp show --json` reports); a file that is not
+    a readable YAML mapping is a `ConfigError` naming it."""
+    from dvc.exceptions import DvcException
     from dvc.utils.serialize import load_yaml
 
-    data = load_yaml(str(path))
+    if not isinstance(read_yaml(path), dict):  # encoding, nesting, syntax: one line
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    try:
+        data = load_yaml(str(path))
+    except DvcException as exc:
+        raise ConfigError(f"{path}: {' '.join(str(exc).split())}") from None
     return json.loads(json.dumps(data))  # plain dicts/lists, as after a JSON round trip
 
 
@@ -267,40 +280,57 @@ class ExpRecord:
     params: dict
     metrics: dict[str, float] | None  # evaluate metrics; None when missing or failed
     state: str  # done | queued | running | failed
+    executor: str = ""  # where a queued or running one runs: tempdir | dvc-task | workspace
+
+
+def _mapping(value: Any, where: str) -> dict:
+    """`value` as a mapping ({} for a missing one, null)."""
+    return {} if value is None else expect(value, dict, where)
 
 
 def parse_exp_show(doc: Any, where: str = "dvc exp show --json") -> dict[str, ExpRecord]:
     """Experiments by name from a `dvc exp show --json` document (the first baseline listed
-    wins when a name repeats, i.e. the current commit's)."""
-    if not isinstance(doc, list):
-        raise ConfigError(f"{where}: expected a JSON list of baselines")
+    wins when a name repeats, i.e. the current commit's). A document of another shape is a
+    `ConfigError` naming `where` and the entry."""
+    expect(doc, list, where)
     out: dict[str, ExpRecord] = {}
-    for entry in doc:
-        if not isinstance(entry, dict) or entry.get("rev") == "workspace":
+    for i, entry in enumerate(doc):
+        at = f"{where}: [{i}]"
+        expect(entry, dict, at)
+        if entry.get("rev") == "workspace":
             continue
-        for exp in entry.get("experiments") or []:
-            revs = exp.get("revs") or []
+        for j, exp in enumerate(expect(entry.get("experiments") or [], list,
+                                       f"{at}.experiments")):
+            at_exp = f"{at}.experiments[{j}]"
+            expect(exp, dict, at_exp)
+            revs = expect(exp.get("revs") or [], list, f"{at_exp}.revs")
             if not revs:
                 continue
-            rev = revs[0]
-            name = rev.get("name") or exp.get("name")
+            rev = expect(revs[0], dict, f"{at_exp}.revs[0]")
+            name = expect(rev.get("name") or exp.get("name") or "", str, f"{at_exp}: name")
             if not name or name in out:
                 continue
-            data = rev.get("data") or {}
-            params = ((data.get("params") or {}).get(PARAMS_FILE) or {}).get("data") or {}
-            executor = exp.get("executor") or {}
-            state = executor.get("state") or "done"
+            data = _mapping(rev.get("data"), f"{at_exp}: data")
+            params_files = _mapping(data.get("params"), f"{at_exp}: data.params")
+            params = _mapping(_mapping(params_files.get(PARAMS_FILE), f"{at_exp}: params")
+                              .get("data"), f"{at_exp}: params")
+            executor = _mapping(exp.get("executor"), f"{at_exp}: executor")
+            state = expect(executor.get("state") or "done", str, f"{at_exp}: executor.state")
             state = "done" if state == "success" else state
             metrics = None
-            ev_out = (params.get("evaluate") or {}).get("out", "results/evaluate")
-            m = ((data.get("metrics") or {}).get(f"{ev_out}/metrics.json") or {}).get("data")
+            evaluate = params.get("evaluate")
+            ev_out = evaluate.get("out") if isinstance(evaluate, dict) else None
+            ev_out = ev_out if isinstance(ev_out, str) else "results/evaluate"
+            m = _mapping(_mapping(data.get("metrics"), f"{at_exp}: metrics")
+                         .get(f"{ev_out}/metrics.json"), f"{at_exp}: metrics").get("data")
             if isinstance(m, dict) and state == "done" and not rev.get("error"):
                 metrics = {k: float(v) for k, v in m.items()
                            if isinstance(v, (int, float)) and not isinstance(v, bool)}
             out[name] = ExpRecord(name=name, rev=str(rev.get("rev")),
                                   baseline=str(entry.get("rev")),
                                   baseline_name=str(entry.get("name") or ""),
-                                  params=params, metrics=metrics, state=state)
+                                  params=params, metrics=metrics, state=state,
+                                  executor=str(executor.get("name") or ""))
     return out
 
 
@@ -418,9 +448,13 @@ def _matches(exp: ExpRecord, row: Row, seed: int) -> bool:
 
 def _header(records: Iterable[ExpRecord]) -> dict[str, str]:
     dataset, steps, batch, rev = set(), set(), set(), set()
+    def section(params: dict, key: str) -> dict:
+        value = params.get(key)
+        return value if isinstance(value, dict) else {}
+
     for e in records:
         p = e.params
-        data, synth, train = p.get("data", {}), p.get("synth", {}), p.get("train", {})
+        data, synth, train = section(p, "data"), section(p, "synth"), section(p, "train")
         if data.get("root") == synth.get("out"):
             counts = "/".join("preset" if synth.get(s) is None else str(synth.get(s))
                               for s in ("train", "val", "test"))
@@ -428,7 +462,8 @@ def _header(records: Iterable[ExpRecord]) -> dict[str, str]:
                         f"train/val/test sequences {counts})")
         else:
             dataset.add(f"Argoverse v1 at {data.get('root')}")
-        epochs = train.get("epochs") or 0
+        epochs = train.get("epochs")
+        epochs = epochs if isinstance(epochs, (int, float)) and not isinstance(epochs, bool) else 0
         steps.add(f"{epochs} epochs" if epochs > 0 else str(train.get("steps")))
         batch.add(str(train.get("batch_size")))
         rev.add(f"{e.baseline[:7]}" + (f" ({e.baseline_name})" if e.baseline_name else ""))
@@ -637,13 +672,105 @@ def pending(planned: Sequence[Planned], existing: dict[str, ExpRecord], head: st
             e = None
         if e is not None and e.metrics is not None and e.params == p.params:
             continue
-        if e is not None and e.state in ("queued", "running"):
-            raise ConfigError(f"experiment {p.name} is {e.state} in the DVC queue; wait for it "
-                              "or `dvc queue kill` it")
+        if e is not None and e.state == "queued":
+            raise ConfigError(f"experiment {p.name} is queued in the DVC queue; wait for it or "
+                              f"remove it with `dvc queue remove {p.name}`")
+        if e is not None and e.state == "running":
+            how = (f"stop it with `dvc queue kill {p.name}`" if e.executor == "dvc-task" else
+                   "stop the `dvc exp run` that runs it")
+            raise ConfigError(f"experiment {p.name} is running ({e.executor or 'DVC'}); wait "
+                              f"for it or {how}")
         todo.append(p)
         if e is not None and e.state == "done":
             replace.append(p.name)
     return todo, replace
+
+
+def _pid_file(cwd: Path, name: str) -> Path:
+    """Where `run_table` records the pid of the `dvc exp run --temp` running experiment `name`."""
+    return cwd / LOG_DIR / f"{name}.pid"
+
+
+def _temp_run(cwd: Path, rev: str) -> tuple[list[Path], Path | None]:
+    """(run-info folders, temp workspace) that DVC keeps for temp experiment `rev` while it runs.
+
+    `dvc exp run --temp` writes its run info (DVC's `ExecutorInfo` JSON, without a pid) to
+    `.dvc/tmp/exps/{standalone/run,run}/<rev>/<rev>.run` and builds the workspace under
+    `.dvc/tmp/exps/standalone/`; DVC lists the experiment as running while both exist. A
+    workspace outside that folder is never returned (so never removed).
+    """
+    exps = cwd / EXPS_TMP
+    folders = [d for d in (exps / "standalone" / "run" / rev, exps / "run" / rev) if d.is_dir()]
+    root = None
+    for folder in folders:
+        try:
+            info = json.loads((folder / f"{rev}.run").read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(info, dict) and isinstance(info.get("root_dir"), str):
+            root = Path(info["root_dir"]).resolve()
+    if root is not None and (exps / "standalone").resolve() not in root.parents:
+        root = None
+    return folders, root
+
+
+def _live_pids(cwd: Path, name: str, root: Path | None) -> list[int] | None:
+    """Live processes of temp experiment `name`: (Linux) each whose working folder is inside its
+    workspace `root` (DVC and the stage it runs) or whose command line is a `dvc exp run` of that
+    name; elsewhere the pid `run_table` recorded, if alive. None where neither can be read."""
+    try:
+        recorded: int | None = int(_pid_file(cwd, name).read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        recorded = None
+    proc = Path("/proc")
+    if not (proc / "self" / "cwd").exists():  # not Linux
+        return None if recorded is None else [recorded] if pid_alive(recorded) else []
+    pids = []
+    for entry in proc.iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:  # a zombie has no command line and no working folder: it is not running
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+            where = Path(os.readlink(entry / "cwd"))
+        except OSError:
+            continue
+        if (root is not None and (where == root or root in where.parents)) or (
+                b"exp" in argv and b"run" in argv and name.encode() in argv):
+            pids.append(int(entry.name))
+    return sorted(pids)
+
+
+def recover_stale(cwd: str | Path, existing: dict[str, ExpRecord], names: Iterable[str],
+                  head: str) -> tuple[dict[str, ExpRecord], list[str]]:
+    """(`existing` without the dead ones, one line per experiment recovered): each experiment of
+    `names` on commit `head` that DVC lists as running in a temp workspace but whose processes
+    are all dead (its `table run` or `dvc exp run` was killed) has its run info and workspace
+    removed, so it runs again. Raises `ConfigError` with the command that stops one still running.
+    """
+    cwd = Path(cwd)
+    kept, lines = dict(existing), []
+    for name in names:
+        e = existing.get(name)
+        if e is None or e.baseline != head or e.state != "running" or e.executor != "tempdir":
+            continue
+        folders, root = _temp_run(cwd, e.rev)
+        pids = _live_pids(cwd, name, root)
+        if pids is None:
+            raise ConfigError(f"experiment {name} is running in {root or 'a temp workspace'} "
+                              "and its process cannot be checked here; wait for it")
+        if pids:
+            listed = " ".join(map(str, pids))
+            raise ConfigError(f"experiment {name} is running (pid {listed}); wait for it or "
+                              f"stop it with `kill {listed}`")
+        if root is not None:  # the workspace first: without it DVC no longer lists the run
+            shutil.rmtree(root, ignore_errors=True)
+        for folder in folders:
+            shutil.rmtree(folder, ignore_errors=True)
+        _pid_file(cwd, name).unlink(missing_ok=True)
+        del kept[name]
+        lines.append(f"recovered {name}: its dvc exp run is dead (killed?); removed its run "
+                     f"info and temp workspace {root or '(gone)'}")
+    return kept, lines
 
 
 _RAN = re.compile(r"^Running stage '([^']+)'")
@@ -709,11 +836,18 @@ def _head(cwd: Path) -> str:
     return res.stdout.strip()
 
 
-def _run_logged(cmd: list[str], cwd: Path, log: Path) -> int:
+def _run_logged(cmd: list[str], cwd: Path, log: Path, pid_file: Path | None = None) -> int:
+    """Run `cmd` with its output in `log`; its pid in `pid_file` while it runs."""
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as f:
-        return subprocess.run(cmd, cwd=cwd, env=_env(), stdout=f, stderr=subprocess.STDOUT,
-                              stdin=subprocess.DEVNULL).returncode
+        proc = subprocess.Popen(cmd, cwd=cwd, env=_env(), stdout=f, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL)
+        if pid_file is not None:
+            atomic_write_bytes(pid_file, f"{proc.pid}\n".encode())
+        rc = proc.wait()
+    if pid_file is not None:
+        pid_file.unlink(missing_ok=True)
+    return rc
 
 
 def _tail(text: str, n: int = 15) -> str:
@@ -757,6 +891,7 @@ def run_table(spec: TableSpec, seeds: int, extras: Sequence[str] = (), jobs: int
     head = _head(cwd)
     params = read_params_file(cwd / PARAMS_FILE)
     planned = plan_table(spec, seeds, extras, params)
+    planned_all = planned
     recorded: list = []
     seconds: dict[str, float] = {}
     if records is not None:
@@ -766,7 +901,6 @@ def run_table(spec: TableSpec, seeds: int, extras: Sequence[str] = (), jobs: int
         recorded = tr.read_records(records_path)
         code = tr.code_fingerprint(cwd)
         known = {r.name: r for r in recorded if r.code == code}
-        planned_all = planned
         planned = [p for p in planned
                    if p.name not in known or known[p.name].params != p.params]
 
@@ -775,9 +909,13 @@ def run_table(spec: TableSpec, seeds: int, extras: Sequence[str] = (), jobs: int
                        if e.baseline == head}
             new = tr.from_experiments(planned_all, on_head, code, seconds)
             tr.write_records(records_path, tr.merge(recorded, new))
-    todo, replace = pending(planned, parse_exp_show(dvc_exp_show(cwd)), head)
+    existing, recovered = recover_stale(cwd, parse_exp_show(dvc_exp_show(cwd)),
+                                        [p.name for p in planned_all], head)
+    todo, replace = pending(planned, existing, head)
     progress = _Progress(len(todo), jobs, out)
-    total = len(spec.rows) * seeds
+    for line in recovered:
+        progress.line(line)
+    total = len(planned_all)
     progress.line(f"table {spec.name}: {total} experiments ({len(spec.rows)} rows × "
                   f"{seeds} seeds) on {head[:7]}, {total - len(todo)} up to date"
                   + (f" ({total - len(planned)} from {records})" if records is not None else "")
@@ -802,7 +940,7 @@ def run_table(spec: TableSpec, seeds: int, extras: Sequence[str] = (), jobs: int
         cmd = _dvc("exp", "run", "--temp", "-n", p.name)
         for o in p.overrides:
             cmd += ["-S", o]
-        rc = _run_logged(cmd, cwd, logs / f"{p.name}.log")
+        rc = _run_logged(cmd, cwd, logs / f"{p.name}.log", _pid_file(cwd, p.name))
         text = (logs / f"{p.name}.log").read_text(errors="replace")
         seconds[p.name] = time.monotonic() - t
         progress.finish(p.name, seconds[p.name], text, rc == 0)
@@ -888,8 +1026,7 @@ def describe(specs: Iterable[TableSpec]) -> str:
 
 
 def read_exp_show_file(path: str | Path) -> Any:
-    """A saved `dvc exp show --json` document."""
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read a dvc exp show --json document ({exc})") from None
+    """A saved `dvc exp show --json` document, its shape checked (`parse_exp_show`)."""
+    doc = read_json(path)
+    parse_exp_show(doc, str(path))
+    return doc

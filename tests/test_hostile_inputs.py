@@ -10,16 +10,23 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
+import math
 import pickle
 import re
+import subprocess
+import sys
 import tarfile
+import typing
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ssl_lanes.cli import main
-from ssl_lanes.errors import DataError, MapError
+from ssl_lanes.errors import ConfigError, DataError, MapError, OutputError
+from ssl_lanes.files import atomic_write_bytes
+from ssl_lanes.params import Params, load_params
 from ssl_lanes.pipeline.argoverse import forecasting as fc
 from ssl_lanes.pipeline.argoverse import map_files as mf
 from ssl_lanes.pipeline.constants import MAP_DIR, SPLIT_DIRS, SPLIT_TARBALLS
@@ -363,3 +370,243 @@ def test_utf8_bom_before_header_is_accepted(dataset_root: Path, tmp_path: Path, 
             assert (seq.city, seq.track_ids) == (ref.city, ref.track_ids)
     res = run_both(dataset_root, tmp_path, capsys, "train")
     assert (res.validate_code, res.preprocess_code) == (0, 0), res.preprocess_err
+
+
+# --- 7. validate ends with its own exit code ------------------------------------------------------
+
+
+def _bad_map_root(dataset_root: Path) -> Path:
+    xml = mf.map_paths(dataset_root / MAP_DIR, City.PIT)[0]
+    xml.write_bytes(xml.read_bytes()[:-100])
+    return dataset_root
+
+
+#: `ssl-lanes validate ROOT` with an exit handler that aborts the process (as a C++ static
+#: destructor that meets a live pyarrow thread does): only a process that skips the runtime's
+#: teardown still ends with validate's own exit code.
+ABORT_AT_EXIT = """
+import ctypes, sys
+libc = ctypes.CDLL(None)
+libc.__cxa_atexit(ctypes.cast(libc.abort, ctypes.c_void_p), None, None)
+from ssl_lanes.cli import run
+run(["validate", sys.argv[1]])
+"""
+
+
+def test_validate_exit_skips_the_teardown_that_aborts(dataset_root: Path) -> None:
+    root = _bad_map_root(dataset_root)
+    res = subprocess.run([sys.executable, "-c", ABORT_AT_EXIT, str(root)], capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 1, res.stderr
+    assert res.stdout.rstrip().endswith("FAILED: 1 problem(s)") and "malformed XML" in res.stdout
+    pyproject = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text()
+    assert 'ssl-lanes = "ssl_lanes.cli:run"' in pyproject  # the program is `run`, not `main`
+
+
+@pytest.mark.slow
+def test_validate_of_a_bad_map_never_aborts(dataset_root: Path) -> None:
+    """60 runs of the real program on a root with one truncated map: exit 1 every time."""
+    root = _bad_map_root(dataset_root)
+    exe = Path(sys.executable).with_name("ssl-lanes")
+    cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "ssl_lanes.cli"]
+    codes = []
+    for _ in range(60):
+        res = subprocess.run([*cmd, "validate", str(root)], capture_output=True, text=True,
+                             timeout=300)
+        assert "terminate called" not in res.stderr, res.stderr
+        codes.append(res.returncode)
+    assert codes == [1] * 60
+
+
+# --- 8. the user's own files: one line, never a traceback -----------------------------------------
+
+
+def _one_error_line(capsys: pytest.CaptureFixture[str], code: int, *needles: str) -> str:
+    captured = capsys.readouterr()
+    assert code == 2, captured
+    [line] = captured.err.splitlines()
+    assert "Traceback" not in captured.err and all(n in line for n in needles), line
+    return line
+
+
+#: Past the YAML parser's recursion limit (it recurses per level, RecursionError).
+NESTED_YAML = "rows: " + "[" * 700 + "]" * 700 + "\n"
+
+
+@pytest.mark.parametrize(("content", "needle"), [
+    (b"title: caf\xe9\n", "not UTF-8 text (byte 0xe9 at offset 10)"),
+    (NESTED_YAML.encode(), "nested too deeply"),
+    (("rows: " + "[" * 70 + "]" * 70 + "\n").encode(), "nested too deeply"),
+    (b"title: T\ndescription: d\nmetrics: [m]\nreference: [a]\nrows: [{name: a}]\n",
+     "reference must be a row name, got ['a']"),
+    (None, "is a folder, not a file"),
+], ids=["not-utf8", "recursion", "depth-70", "reference-list", "folder"])
+def test_bad_table_spec_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                    content: bytes | None, needle: str) -> None:
+    spec = tmp_path / "tables" / "t.yaml"
+    spec.parent.mkdir()
+    if content is None:
+        spec.mkdir()
+    else:
+        spec.write_bytes(content)
+    for argv in (["show", "t", "--from-json", str(tmp_path / "none.json")], ["list"]):
+        code = main(["--params", str(tmp_path / "none.yaml"), "table", "--tables",
+                     str(spec.parent), *argv])
+        _one_error_line(capsys, code, str(spec), needle)
+
+
+REPO = Path(__file__).resolve().parents[1]
+EXP_SHOW = REPO / "tests" / "data" / "exp_show_pretext.json"
+SHOW = ["table", "--tables", str(REPO / "tables"), "show", "pretext"]
+
+
+@pytest.mark.parametrize(("doc", "needle"), [
+    ('[{"rev": "r", "experiments": ["x"]}]',
+     "[0].experiments[0]: expected a mapping, got a string"),
+    ('[{"rev": "r", "experiments": {"a": 1}}]', "[0].experiments: expected a list, got a mapping"),
+    ('[{"experiments": [{"revs": [7]}]}]', "[0].experiments[0].revs[0]: expected a mapping"),
+    ('[{"experiments": [{"revs": [{"name": ["n"]}]}]}]', "name: expected a string, got a list"),
+    ('[{"experiments": [{"revs": [{"name": "n", "data": []}]}]}]', "data: expected a mapping"),
+    ('[{"experiments": [{"revs": [{"name": "n", "data": {"params": {"params.yaml": '
+     '{"data": 3}}}}]}]}]', "params: expected a mapping, got an integer"),
+    ('[{"experiments": [{"executor": "run", "revs": [{"name": "n"}]}]}]',
+     "executor: expected a mapping, got a string"),
+    ('[{"experiments": [{"revs": [{"name": "n", "data": {"metrics": [1]}}]}]}]',
+     "metrics: expected a mapping, got a list"),
+    ('["x"]', "[0]: expected a mapping, got a string"),
+    ('{"rev": "r"}', "expected a list, got a mapping"),
+    ("[" * 100_000 + "]" * 100_000, "nested too deeply"),  # past json's recursion limit
+    ('[{"rev": "caf\xe9"}]', "not UTF-8 text"),
+    ("[{]", "not valid JSON"),
+], ids=["exp-str", "exps-map", "rev-int", "name-list", "data-list", "params-int", "executor-str",
+        "metrics-list", "entry-str", "doc-map", "recursion", "not-utf8", "syntax"])
+def test_malformed_exp_show_document_is_one_line(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str], doc: str,
+                                                 needle: str) -> None:
+    path = tmp_path / "show.json"
+    path.write_bytes(doc.encode("latin-1") if "\xe9" in doc else doc.encode())
+    code = main(["--params", str(tmp_path / "none.yaml"), *SHOW, "--from-json", str(path)])
+    line = _one_error_line(capsys, code, f"{path}: ", needle)
+    assert line.startswith(f"ssl-lanes table: error: {path}: "), line
+
+
+def test_output_under_a_file_or_onto_a_folder_is_one_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "file").write_text("keep\n")
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "folder" / "inside").write_text("keep\n")
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    base = ["--params", str(tmp_path / "none.yaml")]
+    file = tmp_path / "file"
+    for out, needle in ((file / "t.md", f"cannot write it: {file} is a file, not a folder"),
+                        (file / "a" / "t.md", f"cannot write it: {file} is a file, not a folder"),
+                        (tmp_path / "folder", "is a folder; name a file to write")):
+        code = main([*base, *SHOW, "--from-json", str(EXP_SHOW), "-o", str(out)])
+        _one_error_line(capsys, code, str(out), needle)
+        code = main([*base, "submit", "--model", str(tmp_path / "none.pt"), "--out", str(out)])
+        _one_error_line(capsys, code, str(out), needle)  # before the model is even read
+        with pytest.raises(OutputError, match=re.escape(needle)):
+            atomic_write_bytes(out, b"x")  # what every writer goes through
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+    assert (tmp_path / "file").read_text() == "keep\n"
+
+
+@pytest.mark.parametrize(("content", "needle"), [
+    (b"train:\n  lr: 0.1 # \xff\n", "not UTF-8 text (byte 0xff at offset 19)"),
+    (NESTED_YAML.replace("rows", "train").encode(), "nested too deeply"),
+    (("train: " + "{a: " * 80 + "1" + "}" * 80 + "\n").encode(), "nested too deeply"),
+    (None, "is a folder, not a file"),
+], ids=["not-utf8", "recursion", "depth-80", "folder"])
+def test_unreadable_params_file_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                            content: bytes | None, needle: str) -> None:
+    path = tmp_path / "params.yaml"
+    if content is None:
+        path.mkdir()
+    else:
+        path.write_bytes(content)
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        load_params(path)
+    code = main(["--params", str(path), "validate", str(tmp_path)])
+    _one_error_line(capsys, code, f"{path}: ", needle)
+
+
+def _numeric_fields(cls: type, prefix: str = "") -> list[tuple[str, type]]:
+    """(dotted key, int or float) of every number field of the params, nested sections too;
+    tuples of numbers as their item type."""
+    out = []
+    for name, hint in typing.get_type_hints(cls).items():
+        if dataclasses.is_dataclass(hint):
+            out += _numeric_fields(hint, f"{prefix}{name}.")
+            continue
+        args = typing.get_args(hint) if typing.get_origin(hint) is not tuple else ()
+        kinds = {t for t in (hint, *args, *typing.get_args(hint)) if t in (int, float)}
+        if kinds:
+            out.append((f"{prefix}{name}", float if float in kinds else int))
+    return out
+
+
+NUMERIC = _numeric_fields(Params)
+
+
+def test_every_number_field_is_listed() -> None:
+    keys = {k for k, _ in NUMERIC}
+    assert {"train.lr", "train.epochs", "train.seed", "synth.seed", "preprocess.workers",
+            "preprocess.pred_range", "pretrain.mask.ratio", "evaluate.noise_sigma",
+            "model.num_preds", "loss.cls_weight", "maneuver_labels.n_init"} <= keys
+    assert len(NUMERIC) > 70
+
+
+@pytest.mark.parametrize(("key", "kind"), NUMERIC, ids=[k for k, _ in NUMERIC])
+def test_a_nonsense_number_is_one_error_naming_file_and_key(tmp_path: Path, key: str,
+                                                            kind: type) -> None:
+    """NaN, ±inf and (every number field means a count, size, weight, rate, distance, angle,
+    fraction or seed) negative values are refused when params.yaml is read; a pred_range item
+    may be negative."""
+    path = tmp_path / "params.yaml"
+    *sections, name = key.split(".")
+    is_tuple = key == "preprocess.pred_range"
+    bad = [math.nan, math.inf, -math.inf] + ([] if is_tuple else [-1 if kind is int else -1.0])
+    for value in bad:
+        leaf = [-100.0, 100.0, -100.0, value] if is_tuple else value
+        doc: dict = {name: leaf}
+        for section in reversed(sections):
+            doc = {section: doc}
+        path.write_text(json.dumps(doc))  # JSON is YAML; NaN and Infinity read as .nan, .inf
+        path.write_text(path.read_text().replace("-Infinity", "-.inf").replace(
+            "Infinity", ".inf").replace("NaN", ".nan"))
+        with pytest.raises(ConfigError) as err:
+            load_params(path)
+        msg = str(err.value)
+        assert msg.startswith(f"{path}: ") and name in msg and "\n" not in msg, (value, msg)
+
+
+@pytest.mark.parametrize(("text", "needle"), [
+    ("train:\n  epochs: .nan\n", "train: epochs: expected a finite number, got nan"),
+    ("train:\n  epochs: .inf\n", "train: epochs: expected a finite number, got inf"),
+    ("train:\n  lr: .nan\n", "train: lr: expected a finite number, got nan"),
+    ("train:\n  lr: 0\n", "train: lr: expected a value > 0, got 0.0"),
+    ("train:\n  seed: -1\n", "train: seed: expected a value in [0, 4294967295], got -1"),
+    ("synth:\n  seed: -1\n", "synth: seed: expected a value in [0, 4294967295], got -1"),
+    ("preprocess:\n  workers: -1\n", "preprocess: workers: expected a value >= 0, got -1"),
+    ("preprocess:\n  pred_range: [100, -100, -100, 100]\n", "x_min < x_max"),
+])
+def test_the_reported_values_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                         text: str, needle: str) -> None:
+    path = tmp_path / "params.yaml"
+    path.write_text(text)
+    code = main(["--params", str(path), "validate", str(tmp_path)])
+    _one_error_line(capsys, code, f"{path}: ", needle)
+
+
+# --- 9. --rows must name a row -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("rows", [",", "", " , "])
+def test_rows_naming_no_row_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                        rows: str) -> None:
+    for command in ("show", "run"):
+        argv = ["table", "--tables", str(REPO / "tables"), command, "pretext", "--rows", rows]
+        if command == "show":
+            argv += ["--from-json", str(EXP_SHOW)]
+        code = main(["--params", str(tmp_path / "none.yaml"), *argv])
+        _one_error_line(capsys, code, "pretext.yaml: --rows names no row (rows: baseline, ")
