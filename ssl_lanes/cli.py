@@ -143,6 +143,8 @@ def _cmd_table(args: argparse.Namespace, params: Params) -> int:
         if args.from_json is not None or args.rev is not None:
             raise ConfigError("table show: --records renders from the file alone (no --from-json "
                               "or --rev)")
+        if not Path(args.records).is_file():
+            raise ConfigError(f"{args.records}: no such records file")
         exps = table_records.as_experiments(table_records.read_records(args.records))
         doc = None
     else:
