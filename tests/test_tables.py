@@ -578,7 +578,17 @@ def test_killed_table_run_is_run_again(tmp_path: Path) -> None:
     out = _run(path, *KILL_RUN)
     assert "recovered k-b-s0" in out and "1 up to date, 1 to run" in out, out
     assert [n for n, _, _ in _progress(out)] == ["k-b-s0"], out
-    assert _metrics(path) == expected
+    # The same metrics up to CPU training's thread-order noise: two threads make identical
+    # runs differ at ~1e-8 relative (benchmarks/determinism.py, docs/results/learning-curve-*).
+    def leaves(tree: dict, prefix: str = "") -> dict[str, float]:
+        out: dict[str, float] = {}
+        for k, v in tree.items():
+            out.update(leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+        return out
+
+    got, want = leaves(_metrics(path)), leaves(expected)
+    assert got.keys() == want.keys()
+    assert got == pytest.approx(want, rel=1e-5, abs=1e-9)
     assert _temp_workspaces(path) == []
     doc = json.loads(_run(path, sys.executable, "-m", "dvc", "exp", "show", "--json"))
     assert {e.state for e in tables.parse_exp_show(doc).values()} == {"done"}
