@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import subprocess
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ import yaml
 
 from .errors import ConfigError, DataError
 from .files import atomic_write_json
+from .user_files import read_versioned_json
 
 RECORDS_FORMAT = "ssl-lanes-table-records"
 RECORDS_VERSION = 1
@@ -89,15 +89,7 @@ def read_records(path: str | Path) -> list[TableRecord]:
     path = Path(path)
     if not path.exists():
         return []
-    try:
-        doc = json.loads(path.read_bytes().decode("utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise DataError(path, f"not a readable JSON records file ({type(exc).__name__})") from None
-    if not isinstance(doc, dict) or doc.get("format") != RECORDS_FORMAT:
-        raise DataError(path, f"not a {RECORDS_FORMAT} file")
-    if doc.get("version") != RECORDS_VERSION:
-        raise DataError(path, f"records version {doc.get('version')!r}, this code reads "
-                        f"{RECORDS_VERSION}")
+    doc = read_versioned_json(path, RECORDS_FORMAT, RECORDS_VERSION)
     records = doc.get("records")
     if not isinstance(records, list):
         raise DataError(path, "records must be a list")

@@ -93,3 +93,20 @@ def expect(value: Any, kind: type | tuple[type, ...], where: str) -> Any:
         want = " or ".join(_KINDS.get(k, k.__name__) for k in kinds)
         raise ConfigError(f"{where}: expected {want}, got {kind_of(value)}")
     return value
+
+
+def read_versioned_json(path: str | Path, fmt: str, version: int) -> dict:
+    """A JSON document `{"format": fmt, "version": version, ...}` written by this project
+    (records files); a one-line `DataError` naming the file otherwise."""
+    from .errors import DataError
+
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_bytes().decode("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise DataError(p, f"not a readable JSON records file ({type(exc).__name__})") from None
+    if not isinstance(doc, dict) or doc.get("format") != fmt:
+        raise DataError(p, f"not a {fmt} file")
+    if doc.get("version") != version:
+        raise DataError(p, f"records version {doc.get('version')!r}, this code reads {version}")
+    return doc

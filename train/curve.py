@@ -40,6 +40,7 @@ import torch
 from ssl_lanes.errors import ConfigError, DataError
 from ssl_lanes.files import atomic_write, atomic_write_json
 from ssl_lanes.params import EvaluateParams, Params
+from ssl_lanes.user_files import read_versioned_json
 
 from .evaluate import run_evaluate
 from .trainer import _load_checkpoint, _Unusable, pick_device, run_fingerprint, run_training
@@ -96,15 +97,7 @@ class CurvePoint:
 def read_records(path: str | Path) -> tuple[dict, list[CurvePoint]]:
     """(header, points) of a records file; `DataError` naming the file when it is not one."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise DataError(path, f"not a readable JSON records file ({type(exc).__name__})") from None
-    if not isinstance(doc, dict) or doc.get("format") != RECORDS_FORMAT:
-        raise DataError(path, f"not a {RECORDS_FORMAT} file")
-    if doc.get("version") != RECORDS_VERSION:
-        raise DataError(path, f"records version {doc.get('version')!r}, this code reads "
-                        f"{RECORDS_VERSION}")
+    doc = read_versioned_json(path, RECORDS_FORMAT, RECORDS_VERSION)
     points = []
     fields = {f.name for f in dataclasses.fields(CurvePoint)}
     for i, rec in enumerate(doc.get("points", [])):
